@@ -1,0 +1,1 @@
+"""Shared names and typed records that keep the layers in agreement."""
