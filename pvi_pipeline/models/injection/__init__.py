@@ -1,1 +1,62 @@
-"""models/injection."""
+"""Injection methods: one file each, found by name.
+
+    policy = make_method("pvi", head, aux_dims={"vjepa2": 1408})
+    list_methods()  # ["none", "pvi", "concat", "controlnet", "referencenet", "controlvla"]
+
+A new method is one file in this folder (a subclass of InjectionMethod with `name`) plus one line
+in METHODS.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Mapping
+from typing import Any
+
+from pvi_pipeline.models.injection.base import AuxProjector, InjectionMethod, zero_module
+
+# registry name -> module in this package (imported when first asked for)
+METHODS: dict[str, str] = {
+    "none": "none",
+    "pvi": "pvi",
+    "concat": "concat",
+    "controlnet": "controlnet",
+    "referencenet": "referencenet",
+    "controlvla": "controlvla",
+}
+
+
+def list_methods() -> list[str]:
+    return list(METHODS)
+
+
+def get_method_class(name: str) -> type[InjectionMethod]:
+    if name not in METHODS:
+        raise ValueError(f"unknown injection method {name!r}; known methods: {', '.join(METHODS)}")
+    importlib.import_module(f"{__name__}.{METHODS[name]}")
+    return InjectionMethod.registry[name]
+
+
+def make_method(
+    name: str,
+    head: Any,
+    aux_dims: Mapping[str, int] | None = None,
+    *,
+    zero_init: bool = True,
+    freeze_projector: bool = False,
+    gradient_checkpointing: bool = False,
+    seed: int = 0,
+) -> InjectionMethod:
+    """Wrap a base FlowMatchingActionHead with method `name`; the trainable set is applied."""
+    cls = get_method_class(name)
+    return cls.from_base(
+        head,
+        aux_dims,
+        zero_init=zero_init,
+        freeze_projector=freeze_projector,
+        gradient_checkpointing=gradient_checkpointing,
+        seed=seed,
+    )
+
+
+__all__ = ["AuxProjector", "InjectionMethod", "get_method_class", "list_methods", "make_method", "zero_module"]

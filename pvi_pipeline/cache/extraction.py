@@ -1,0 +1,474 @@
+"""The extraction job: plan the store, then run work units locally, in N processes or on Dask.
+
+    job = ExtractJob(datasets=["demos/"], out="cache.zarr", encoders=["vjepa2-tiny"], vlm="vlm-tiny")
+    plan = make_plan(job)                      # units, layout, sizes (no weights read)
+    store = prepare_store(job, plan)           # coordinator: create once (or reopen)
+    results = run_local(job, store)            # or run_workers(job, store, 4) / run_dask(job, store, addr)
+
+Every driver runs the same `run_unit`: claim the unit's lease, skip it if committed, load the
+episode (frames decoded once), `extract_episode_features`, `CacheStore.write_unit` (temp folder,
+fsync, rename, done marker), release. A failure marks the unit failed with the reason and
+leaves everything committed untouched.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+import traceback
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from pvi_pipeline.cache.features import extract_episode_features
+from pvi_pipeline.cache.store import CacheStore, LeaseLost, feature_spec_for
+from pvi_pipeline.errors import UserError
+from pvi_pipeline.schemas.cache import VLM_FEATURE, CacheLayout, DatasetRef, ShrinkOptions, UnitSpec
+from pvi_pipeline.schemas.keys import ACTION, OBS_STATE
+
+
+class ExtractJob(BaseModel):
+    """Resolved settings of one `pvi-pipeline extract` (written next to the store as extract.json)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    datasets: list[str]
+    out: str
+    encoders: list[str] = ["vjepa2-tiny"]
+    vlm: str | None = "vlm-tiny"
+    frames: int = Field(8, ge=1, description="window length T")
+    sample_fps: float = Field(4.0, gt=0)
+    action_horizon: int = Field(16, ge=1)
+    anchor_stride: int = Field(1, ge=1)
+    pool: int = Field(1, ge=1)
+    last_tubelet_only: bool = False
+    compress: bool = False
+    lease_timeout_s: float = Field(600.0, gt=0)
+    checkpoint_dir: str | None = None
+    device: str = "cpu"
+    batch_size: int = Field(16, ge=1, description="windows per encoder forward")
+    torch_threads: int | None = Field(None, description="per worker; default cores // workers")
+
+    def key(self) -> str:
+        return hashlib.sha256(self.model_dump_json().encode()).hexdigest()[:12]
+
+
+@dataclass
+class Plan:
+    layout: CacheLayout
+    units: list[UnitSpec]
+    infos: list[Any]  # data.lerobot.DatasetInfo per dataset
+
+
+@dataclass
+class UnitResult:
+    unit: str
+    status: str  # "done" | "skipped" | "failed" | "busy"
+    samples: int = 0
+    seconds: float = 0.0
+    reason: str = ""
+    encode_s: float = 0.0
+
+
+def unit_id(dataset_index: int, episode_index: int) -> str:
+    return f"{dataset_index:02d}_{episode_index:06d}"
+
+
+def _dtype_for(job: ExtractJob, name: str) -> str:
+    from pvi_pipeline.encoders.presets import PRESETS
+
+    tiny = (name in PRESETS and PRESETS[name].tiny) or name.endswith("-tiny")
+    return "bfloat16" if job.device.startswith("cuda") and not tiny else "float32"
+
+
+def _checkpoint_for(job: ExtractJob, name: str) -> str | None:
+    if job.checkpoint_dir is None:
+        return None
+    sub = Path(job.checkpoint_dir) / name
+    return str(sub if sub.is_dir() else job.checkpoint_dir)
+
+
+def encoder_specs(job: ExtractJob) -> tuple[list[Any], Any | None]:
+    """Specs of the job's encoders and VLM from their configs alone (no weights read)."""
+    from pvi_pipeline.encoders import spec_from_preset
+
+    specs = [
+        spec_from_preset(n, dtype=_dtype_for(job, n), pool=job.pool, last_tubelet_only=job.last_tubelet_only)
+        for n in job.encoders
+    ]
+    vlm = spec_from_preset(job.vlm, dtype=_dtype_for(job, job.vlm)) if job.vlm else None
+    return specs, vlm
+
+
+def _spec_dict(spec: Any) -> dict[str, Any]:
+    d = spec.to_dict()
+    d.pop("checkpoint", None)  # where the weights live is not what they compute
+    return d
+
+
+def make_plan(job: ExtractJob, num_views: int | None = None) -> Plan:
+    """Units (one per episode per dataset), layout and feature shapes; reads no weights."""
+    from pvi_pipeline.data.lerobot import open_dataset
+    from pvi_pipeline.data.windows import WindowSpec
+
+    if not job.datasets:
+        raise UserError("extract: give at least one --dataset")
+    infos = [open_dataset(d) for d in job.datasets]
+    views = {len(i.views) for i in infos}
+    if len(views) != 1:
+        raise UserError(f"extract: datasets have different numbers of camera views {sorted(views)}; one store needs one")
+    v = num_views or views.pop()
+    window = WindowSpec(num_frames=job.frames, sample_fps=job.sample_fps, action_horizon=job.action_horizon)
+    enc_specs, vlm_spec = encoder_specs(job)
+    names = [s.name for s in enc_specs]
+    if len(set(names)) != len(names):
+        raise UserError(f"extract: two --encoder give the same feature name {names}")
+
+    features = {}
+    for s in enc_specs:
+        features[s.name] = feature_spec_for(s.name, (s.tokens(job.frames, v), s.width), s.out_dtype, "encoder")
+    if vlm_spec is not None:
+        features[VLM_FEATURE] = feature_spec_for(
+            VLM_FEATURE, (vlm_spec.max_tokens, vlm_spec.width), vlm_spec.out_dtype, "vlm"
+        )
+        features["vl_mask"] = feature_spec_for("vl_mask", (vlm_spec.max_tokens,), "bool", "data")
+    state_dim = int(infos[0].features.get(OBS_STATE, {}).get("shape", [14])[0])
+    action_dim = int(infos[0].features.get(ACTION, {}).get("shape", [14])[0])
+    for name, shape, dt in (
+        ("state", (state_dim,), "float32"),
+        ("action", (job.action_horizon, action_dim), "float32"),
+        ("action_mask", (job.action_horizon,), "bool"),
+        ("episode_index", (), "int64"),
+        ("frame_index", (), "int64"),
+        ("task_index", (), "int64"),
+    ):
+        features[name] = feature_spec_for(name, shape, dt, "data")
+
+    units = []
+    for d, info in enumerate(infos):
+        for ep, length in sorted(info.lengths.items()):
+            n = len(range(0, length, job.anchor_stride))
+            units.append(UnitSpec(id=unit_id(d, ep), dataset_index=d, episode_index=ep, num_frames=length, num_samples=n))
+    layout = CacheLayout(
+        datasets=[
+            DatasetRef(root=str(Path(i.root).resolve()), identity=i.identity, fps=i.fps, num_episodes=len(i.episodes), tasks=i.tasks)
+            for i in infos
+        ],
+        encoders={s.name: _spec_dict(s) for s in enc_specs},
+        vlm=_spec_dict(vlm_spec) if vlm_spec is not None else {},
+        window=window.to_dict(),
+        shrink=ShrinkOptions(anchor_stride=job.anchor_stride, spatial_pool=job.pool, last_tubelet_only=job.last_tubelet_only),
+        compress=job.compress,
+        features=features,
+    )
+    return Plan(layout, units, infos)
+
+
+def dataset_stats(infos: list[Any]) -> dict[str, dict[str, list[float]]]:
+    """Normalization stats of state and action over every frame of every dataset.
+
+    Computed by the coordinator from the parquet rows (no video decoded) before workers start,
+    so they are fixed in the root attributes. Episodes with NaN/inf rows are left out (their
+    units fail on their own, naming the field).
+    """
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    from pvi_pipeline.data.stats import compute_stats
+
+    parts: dict[str, list[np.ndarray]] = {OBS_STATE: [], ACTION: []}
+    for info in infos:
+        wanted = set(info.episodes)
+        for path in sorted((Path(info.root) / "data").rglob("*.parquet")):
+            table = pq.read_table(path, columns=[OBS_STATE, ACTION, "episode_index"])
+            eps = table.column("episode_index").to_numpy()
+            cols = {}
+            for key in (OBS_STATE, ACTION):
+                flat = pc.list_flatten(table.column(key)).to_numpy(zero_copy_only=False)
+                cols[key] = flat.reshape(table.num_rows, -1).astype(np.float64)
+            for ep in np.unique(eps):
+                rows = eps == ep
+                if int(ep) not in wanted:
+                    continue
+                if all(np.isfinite(cols[k][rows]).all() for k in cols):
+                    for k in cols:
+                        parts[k].append(cols[k][rows])
+    if not parts[OBS_STATE]:
+        raise UserError(f"extract: no episode with finite state/action in {[str(i.root) for i in infos]}")
+    return {
+        "state": compute_stats(np.concatenate(parts[OBS_STATE])),
+        "action": compute_stats(np.concatenate(parts[ACTION])),
+    }
+
+
+def prepare_store(job: ExtractJob, plan: Plan, overwrite: bool = False) -> CacheStore:
+    """Coordinator: create the store's structure once (or reopen it; other settings refused)."""
+    path = Path(job.out)
+    if path.exists() and (path / "zarr.json").exists() and not overwrite:
+        store = CacheStore.open(path, lease_timeout_s=job.lease_timeout_s)
+        store._check_fingerprint(plan.layout.fingerprint())
+        return store
+    stats = dataset_stats(plan.infos)
+    return CacheStore.create(path, plan.layout, stats, plan.units, overwrite=overwrite, lease_timeout_s=job.lease_timeout_s)
+
+
+# -- the worker side ----------------------------------------------------------------------------
+
+
+class Extractor:
+    """Loaded encoders + VLM of one worker (loaded once, reused for every unit)."""
+
+    def __init__(self, job: ExtractJob, store: CacheStore):
+        import torch
+
+        from pvi_pipeline.data.windows import WindowSpec
+        from pvi_pipeline.encoders import load_encoder, load_vlm
+
+        self.job = job
+        self.window = WindowSpec.from_dict(store.window)
+        self.encoders = [
+            load_encoder(
+                n,
+                checkpoint=_checkpoint_for(job, n),
+                device=job.device,
+                dtype=getattr(torch, _dtype_for(job, n)),
+                pool=job.pool,
+                last_tubelet_only=job.last_tubelet_only,
+            )
+            for n in job.encoders
+        ]
+        self.vlm = (
+            load_vlm(job.vlm, checkpoint=_checkpoint_for(job, job.vlm), device=job.device, dtype=getattr(torch, _dtype_for(job, job.vlm)))
+            if job.vlm
+            else None
+        )
+        for enc in self.encoders:
+            want = store.layout.features[enc.name]
+            got = [enc.width, str(enc.out_dtype).removeprefix("torch.")]
+            if [want.shape[-1], want.logical_dtype] != got:
+                raise UserError(
+                    f"{store.path}: encoder {enc.name} gives width/dtype {got}, the store holds "
+                    f"{[want.shape[-1], want.logical_dtype]}; use the settings the store was made with"
+                )
+
+    def features(self, episode, timings: dict[str, float] | None = None) -> dict[str, np.ndarray]:
+        return extract_episode_features(
+            episode,
+            self.encoders,
+            self.vlm,
+            self.window,
+            self.job.anchor_stride,
+            batch_size=self.job.batch_size,
+            timings=timings,
+        )
+
+
+def run_unit(job: ExtractJob, store: CacheStore, extractor: Extractor, unit: UnitSpec) -> UnitResult:
+    """Claim, extract, commit one unit. Never raises for a bad episode: it reports "failed"."""
+    from pvi_pipeline.data.lerobot import load_episode
+
+    start = time.perf_counter()
+    lease = store.ledger.claim(unit.id)
+    if lease is None:
+        return UnitResult(unit.id, "busy")
+    try:
+        if store.is_committed(unit.id):
+            return UnitResult(unit.id, "skipped")
+        lease.keep_alive(max(0.05, job.lease_timeout_s / 3))
+        store.clear_unit(unit.id)
+        timings: dict[str, float] = {}
+        try:
+            episode = load_episode(job.datasets[unit.dataset_index], unit.episode_index)
+            arrays = extractor.features(episode, timings)
+            if len(arrays["frame_index"]) != unit.num_samples:
+                raise UserError(f"unit {unit.id}: {len(arrays['frame_index'])} samples, the plan says {unit.num_samples}")
+            store.write_unit(unit, arrays, lease=lease, extra={"timings": timings})
+        except LeaseLost as err:
+            return UnitResult(unit.id, "busy", reason=str(err))
+        except Exception as err:  # a bad episode (or a bug) fails this unit only
+            reason = _reason(job, unit, err)
+            store.clear_unit(unit.id)
+            store.ledger.mark_failed(unit.id, reason)
+            return UnitResult(unit.id, "failed", reason=reason, seconds=time.perf_counter() - start)
+        return UnitResult(
+            unit.id, "done", unit.num_samples, time.perf_counter() - start, encode_s=timings.get("encode_s", 0.0)
+        )
+    finally:
+        lease.release()
+
+
+def _reason(job: ExtractJob, unit: UnitSpec, err: Exception) -> str:
+    from pvi_pipeline.data.lerobot import DatasetError
+
+    where = f"unit {unit.id} (dataset {job.datasets[unit.dataset_index]}, episode {unit.episode_index})"
+    if isinstance(err, (DatasetError, UserError)):
+        return f"{where}: {err}"
+    last = traceback.extract_tb(err.__traceback__)[-1]
+    return f"{where}: {type(err).__name__}: {err} (at {Path(last.filename).name}:{last.lineno})"
+
+
+def set_torch_threads(job: ExtractJob, workers: int) -> int:
+    """Torch threads per worker: job.torch_threads, else cores // workers (never oversubscribe;
+    2 processes x 2 threads on 2 cores ran 3x slower, reference zarr_cache_bench.md §5.2)."""
+    import torch
+
+    n = job.torch_threads or max(1, (os.cpu_count() or 1) // max(1, workers))
+    torch.set_num_threads(n)
+    return n
+
+
+def pending_units(store: CacheStore) -> list[UnitSpec]:
+    done = set(store.ledger.done())
+    return [u for u in store.units() if u.id not in done or not store.is_committed(u.id)]
+
+
+def run_local(job: ExtractJob, store: CacheStore, progress: bool = True, extractor: Extractor | None = None) -> list[UnitResult]:
+    """This process works through every unit until each is committed or has failed once.
+
+    Units another live worker holds are revisited until they are committed or their lease goes
+    stale (then taken over), so independent processes on several machines can share a store.
+    """
+    set_torch_threads(job, 1)
+    extractor = extractor or Extractor(job, store)
+    todo = pending_units(store)
+    results: dict[str, UnitResult] = {}
+    bar = _bar(len(todo), progress)
+    samples, t0 = 0, time.perf_counter()
+    while todo:
+        busy = []
+        for unit in todo:
+            r = run_unit(job, store, extractor, unit)
+            if r.status == "busy":
+                busy.append(unit)
+                continue
+            results[unit.id] = r
+            samples += r.samples
+            _tick(bar, r, samples, t0)
+        todo = [u for u in busy if not store.is_committed(u.id)]
+        for u in busy:
+            if store.is_committed(u.id):
+                results[u.id] = UnitResult(u.id, "skipped")
+                _tick(bar, results[u.id], samples, t0)
+        if todo:
+            time.sleep(min(2.0, job.lease_timeout_s / 4))
+    if bar is not None:
+        bar.close()
+    return list(results.values())
+
+
+def _bar(total: int, progress: bool):
+    if not progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="unit", desc="extract", dynamic_ncols=True)
+
+
+def _tick(bar, r: UnitResult, samples: int, t0: float) -> None:
+    if bar is None:
+        return
+    bar.update(1)
+    bar.set_postfix(windows_per_s=f"{samples / max(1e-9, time.perf_counter() - t0):.1f}", last=r.status)
+
+
+# -- several processes / Dask -----------------------------------------------------------------
+
+# One Extractor per worker process, built by the pool initializer or the Dask worker plugin the
+# first time a unit runs there: models load once per worker, not once per task.
+_WORKER: dict[str, tuple[CacheStore, Extractor]] = {}
+
+
+def _worker_state(job: ExtractJob) -> tuple[CacheStore, Extractor]:
+    key = job.key()
+    if key not in _WORKER:
+        store = CacheStore.open(job.out, lease_timeout_s=job.lease_timeout_s)
+        _WORKER[key] = (store, Extractor(job, store))
+    return _WORKER[key]
+
+
+def _init_process(job_json: str, workers: int) -> None:
+    job = ExtractJob.model_validate_json(job_json)
+    set_torch_threads(job, workers)
+    _worker_state(job)
+
+
+def unit_task(job_json: str, unit_json: str) -> dict[str, Any]:
+    """A picklable task: run one unit in this worker (its models loaded once). Returns a dict."""
+    job = ExtractJob.model_validate_json(job_json)
+    store, extractor = _worker_state(job)
+    r = run_unit(job, store, extractor, UnitSpec.model_validate_json(unit_json))
+    return r.__dict__
+
+
+def _collect(results_iter, total: int, progress: bool) -> list[UnitResult]:
+    bar = _bar(total, progress)
+    out, samples, t0 = [], 0, time.perf_counter()
+    for d in results_iter:
+        r = UnitResult(**d)
+        out.append(r)
+        samples += r.samples
+        _tick(bar, r, samples, t0)
+    if bar is not None:
+        bar.close()
+    return out
+
+
+def run_workers(job: ExtractJob, store: CacheStore, workers: int, progress: bool = True) -> list[UnitResult]:
+    """`--workers N`: N local processes (spawned), each loading the models once."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    todo = pending_units(store)
+    job_json = job.model_dump_json()
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_process, initargs=(job_json, workers)) as pool:
+        results = _collect(pool.map(unit_task, [job_json] * len(todo), [u.model_dump_json() for u in todo]), len(todo), progress)
+    return _finish_busy(job, store, results, progress)
+
+
+def run_dask(job: ExtractJob, store: CacheStore, scheduler: Any, progress: bool = True) -> list[UnitResult]:
+    """`--scheduler tcp://HOST:PORT` (or a `distributed.Client`): `client.map` over the units."""
+    from distributed import Client, as_completed
+
+    client = scheduler if isinstance(scheduler, Client) else Client(scheduler)
+    try:
+        todo = pending_units(store)
+        job_json = job.model_dump_json()
+        futures = client.map(unit_task, [job_json] * len(todo), [u.model_dump_json() for u in todo], pure=False)
+        results = _collect((f.result() for f in as_completed(futures)), len(todo), progress)
+    finally:
+        if client is not scheduler:
+            client.close()
+    return _finish_busy(job, store, results, progress)
+
+
+def _finish_busy(job: ExtractJob, store: CacheStore, results: list[UnitResult], progress: bool) -> list[UnitResult]:
+    """Units that were held by some other process: wait for them here (or take them over)."""
+    busy = [r for r in results if r.status == "busy"]
+    if not busy:
+        return results
+    rest = run_local(job, store, progress=progress)
+    by_id = {r.unit: r for r in results if r.status != "busy"} | {r.unit: r for r in rest}
+    return list(by_id.values())
+
+
+def summarize(store: CacheStore, results: list[UnitResult]) -> tuple[str, int]:
+    """(summary text, number of failed units)."""
+    counts: dict[str, int] = {}
+    for r in results:
+        counts[r.status] = counts.get(r.status, 0) + 1
+    failed = [r for r in results if r.status == "failed"]
+    done = [r for r in results if r.status == "done"]
+    secs = sum(r.seconds for r in done)
+    enc = sum(r.encode_s for r in done)
+    committed = sum(1 for u in store.units() if store.ledger.is_done(u.id))
+    lines = [
+        f"{store.path}: {counts.get('done', 0)} units extracted now, {len(failed)} failed; "
+        f"{committed} of {len(store.units())} units committed in the store"
+        + (f"; {sum(r.samples for r in done)} windows in {secs:.1f} s ({enc / secs:.0%} inside encoder forwards)" if secs > 0 else "")
+    ]
+    lines += [f"  FAILED {r.reason}" for r in failed]
+    return "\n".join(lines), len(failed)

@@ -1,0 +1,328 @@
+"""`CacheLoader`: an infinite, exactly resumable stream of training batches from feature caches.
+
+Reading strategy (reference zarr_cache_bench.md §6.4):
+- the small per-sample arrays (state, action chunk + mask, VLM mask, indices: ~1 KB a sample)
+  of every committed unit are read once at start-up, one call per (feature, unit), and held in
+  RAM, already normalized with the cache's statistics;
+- the large features (encoder tokens, VLM embeddings) are read one sample per call (one chunk
+  file each) by a pool of `num_workers` threads, `prefetch` batches ahead.
+
+Order: the stream is a pure function of (seed, position). Global stream position `p` is drawn
+from cache `c(p)` (per-block seeded choice by the mixture weights); it is the `q`-th draw from
+that cache, and that cache's sample is `perm(seed, c, epoch = q // N_c)[q % N_c]`: a fresh
+uniform permutation of the whole cache each epoch, so no episode is re-read to shuffle. Rank `r`
+of `W` takes batch `k` = positions `[(k·W + r)·B, (k·W + r + 1)·B)`, so ranks are disjoint and
+together cover every epoch. `state_dict()` is just the next batch index: resume is exact.
+
+    loader = CacheLoader(["cache.zarr"], aux=["vjepa2"], batch_size=32, seed=0)
+    batch = next(iter(loader))   # dict keyed by schemas.keys (B_STATE, B_ACTION, B_AUX, ...)
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pvi_pipeline.cache.store import CacheStore
+from pvi_pipeline.errors import UserError
+from pvi_pipeline.schemas import keys
+from pvi_pipeline.schemas.cache import VLM_FEATURE
+
+MIX_BLOCK = 4096  # stream positions per seeded mixture draw
+
+
+def to_torch(array: np.ndarray, logical_dtype: str):
+    """numpy array in its stored dtype -> torch tensor of the logical dtype, without a copy
+    (bf16 is stored as uint16 bits: view them as int16, then as bfloat16)."""
+    import torch
+
+    if logical_dtype == "bfloat16":
+        return torch.from_numpy(array.view(np.int16)).view(torch.bfloat16)
+    return torch.from_numpy(array)
+
+
+class _Source:
+    """One cache: small features in RAM, lazily opened large-feature arrays."""
+
+    def __init__(self, path: str | Path, index: int, aux: list[str], with_vlm: bool):
+        from pvi_pipeline.data.stats import normalize
+
+        self.store = CacheStore.open(path)
+        self.index = index
+        feats = self.store.layout.features
+        missing = [a for a in aux if a not in feats or feats[a].source != "encoder"]
+        if missing:
+            have = sorted(n for n, f in feats.items() if f.source == "encoder")
+            raise UserError(
+                f"{path}: cache has no encoder feature {missing}; it holds {have}. "
+                "Re-extract with --encoder for it, or train with --aux among those."
+            )
+        self.large = list(aux) + ([VLM_FEATURE] if with_vlm else [])
+        manifest = self.store.manifest()
+        if manifest.num_rows == 0:
+            raise UserError(
+                f"{path}: the cache has no committed samples (empty manifest.parquet); "
+                f"run `pvi-pipeline extract` to completion or check `pvi-pipeline status {path}`"
+            )
+        self.size = manifest.num_rows
+        unit_col = manifest.column("unit").to_pylist()
+        self.units = list(dict.fromkeys(unit_col))
+        unit_pos = {u: i for i, u in enumerate(self.units)}
+        self.sample_unit = np.array([unit_pos[u] for u in unit_col], dtype=np.int64)
+        self.sample_row = manifest.column("sample").to_numpy()
+
+        small = ["state", "action", "action_mask", "vl_mask", "episode_index", "frame_index", "task_index"]
+        if not with_vlm:
+            small.remove("vl_mask")
+        per_unit = {u: self.store.read_unit(u, small) for u in self.units}
+        ram = {}
+        for name in small:
+            full = np.concatenate([per_unit[u][name] for u in self.units])
+            # manifest rows index the unit arrays: gather them in manifest order
+            offsets = np.cumsum([0] + [len(per_unit[u][name]) for u in self.units])[:-1]
+            ram[name] = full[offsets[self.sample_unit] + self.sample_row]
+        ram["state"] = normalize(ram["state"], self.store.stats["state"]).astype(np.float32)
+        ram["action"] = normalize(ram["action"], self.store.stats["action"]).astype(np.float32)
+        self.ram = ram
+        self.logical = {n: feats[n].logical_dtype for n in self.large}
+        self._arrays: dict[tuple[str, int], Any] = {}
+
+    def read_large(self, i: int) -> dict[str, np.ndarray]:
+        """Large features of sample i (one chunk read per feature), stored dtypes."""
+        unit, row = int(self.sample_unit[i]), int(self.sample_row[i])
+        out = {}
+        for name in self.large:
+            arr = self._arrays.get((name, unit))
+            if arr is None:
+                arr = self._arrays.setdefault((name, unit), self.store.array(name, self.units[unit]))
+            out[name] = arr[row]
+        return out
+
+
+class CacheLoader:
+    """Batches from one or several caches (a multi-task mixture).
+
+    paths:      cache stores; `weights` gives each one's share of the samples (default: by size)
+    aux:        encoder feature names to read into batch[B_AUX] (may be empty)
+    with_vlm:   also read VLM embeddings + mask (B_VL_EMBS, B_VL_MASK)
+    rank, world_size: data-parallel sharding (disjoint batches per rank)
+    num_workers: reader threads for the per-sample large-feature reads; prefetch: batches ahead
+    embodiment_id: value of batch[B_EMBODIMENT] (one robot per cache set)
+
+    Batch (torch tensors): state [B, S] f32, action [B, H, A] f32 (both normalized to [-1, 1]),
+    action_mask [B, H] bool, vl_embs [B, S_vl, D], vl_mask [B, S_vl] bool,
+    aux {name: [B, N, d_E]} (bf16 caches give bf16 tensors), embodiment_id / task_index /
+    episode_index / frame_index [B] long.
+    """
+
+    def __init__(
+        self,
+        paths: list[str | Path] | str | Path,
+        aux: list[str] | tuple[str, ...] = ("vjepa2",),
+        batch_size: int = 32,
+        seed: int = 0,
+        rank: int = 0,
+        world_size: int = 1,
+        weights: list[float] | None = None,
+        *,
+        with_vlm: bool = True,
+        num_workers: int = 2,
+        prefetch: int = 2,
+        embodiment_id: int = 0,
+    ):
+        if isinstance(paths, (str, Path)):
+            paths = [paths]
+        if not paths:
+            raise UserError("CacheLoader: no cache paths given")
+        if not 0 <= rank < world_size:
+            raise UserError(f"CacheLoader: rank {rank} is outside world_size {world_size}")
+        if batch_size < 1:
+            raise UserError(f"CacheLoader: batch_size must be >= 1, got {batch_size}")
+        self.sources = [_Source(p, i, list(aux), with_vlm) for i, p in enumerate(paths)]
+        self.aux = list(aux)
+        self.with_vlm = with_vlm
+        self.batch_size = batch_size
+        self.seed = int(seed)
+        self.rank = rank
+        self.world_size = world_size
+        self.embodiment_id = embodiment_id
+        sizes = np.array([s.size for s in self.sources], dtype=np.float64)
+        w = sizes if weights is None else np.asarray(weights, dtype=np.float64)
+        if w.shape != sizes.shape or (w < 0).any() or w.sum() <= 0:
+            raise UserError(f"CacheLoader: weights {weights} must be {len(paths)} non-negative numbers, not all 0")
+        self.weights = w / w.sum()
+        self.num_workers = max(1, num_workers)
+        self.prefetch = max(0, prefetch)
+        self.data_wait_s = 0.0
+        self._next = 0  # next batch index of this rank
+        self._block_counts: list[np.ndarray] = [np.zeros(len(self.sources), dtype=np.int64)]
+        self._blocks: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._perms: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
+        self._pool: ThreadPoolExecutor | None = None
+        self._pending: dict[int, list[Future]] = {}
+
+    # -- the order: pure functions of (seed, position) ------------------------------------------
+
+    @property
+    def num_samples(self) -> int:
+        return sum(s.size for s in self.sources)
+
+    @property
+    def epoch(self) -> float:
+        """Epochs of the mixture consumed by all ranks together."""
+        return self._next * self.world_size * self.batch_size / self.num_samples
+
+    def _block_choice(self, block: int) -> np.ndarray:
+        if len(self.sources) == 1:
+            return np.zeros(MIX_BLOCK, dtype=np.int64)
+        rng = np.random.default_rng([self.seed, 0x6D6978, block])
+        return rng.choice(len(self.sources), size=MIX_BLOCK, p=self.weights)
+
+    def _block(self, block: int) -> tuple[np.ndarray, np.ndarray]:
+        """(cache chosen at each position of the block, how many earlier positions of the block
+        chose the same cache)."""
+        hit = self._blocks.get(block)
+        if hit is None:
+            choice = self._block_choice(block)
+            onehot = np.eye(len(self.sources), dtype=np.int64)[choice]  # [MIX_BLOCK, C]
+            within = (np.cumsum(onehot, axis=0) - onehot)[np.arange(MIX_BLOCK), choice]
+            hit = self._blocks[block] = (choice, within)
+            while len(self._blocks) > 4:
+                self._blocks.popitem(last=False)
+        return hit
+
+    def _counts_before(self, block: int) -> np.ndarray:
+        while len(self._block_counts) <= block:
+            b = len(self._block_counts) - 1
+            add = np.bincount(self._block_choice(b), minlength=len(self.sources))
+            self._block_counts.append(self._block_counts[-1] + add)
+        return self._block_counts[block]
+
+    def _perm(self, source: int, epoch: int) -> np.ndarray:
+        key = (source, epoch)
+        perm = self._perms.get(key)
+        if perm is None:
+            rng = np.random.default_rng([self.seed, source, epoch])
+            perm = rng.permutation(self.sources[source].size)
+            self._perms[key] = perm
+            while len(self._perms) > 2 * len(self.sources):
+                self._perms.popitem(last=False)
+        return perm
+
+    def positions(self, batch: int) -> np.ndarray:
+        """Global stream positions of this rank's `batch`-th batch."""
+        start = (batch * self.world_size + self.rank) * self.batch_size
+        return np.arange(start, start + self.batch_size, dtype=np.int64)
+
+    def samples(self, batch: int) -> list[tuple[int, int]]:
+        """(cache index, sample index in that cache's manifest) for this rank's batch."""
+        out = []
+        for p in self.positions(batch):
+            block, off = divmod(int(p), MIX_BLOCK)
+            choice, within = self._block(block)
+            c = int(choice[off])
+            q = int(self._counts_before(block)[c] + within[off])
+            size = self.sources[c].size
+            out.append((c, int(self._perm(c, q // size)[q % size])))
+        return out
+
+    # -- reading ----------------------------------------------------------------------------
+
+    def _submit(self, batch: int) -> None:
+        if batch in self._pending:
+            return
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(self.num_workers, thread_name_prefix="cache-reader")
+        self._pending[batch] = [self._pool.submit(self.sources[c].read_large, i) for c, i in self.samples(batch)]
+
+    def _assemble(self, batch: int, large: list[dict[str, np.ndarray]]) -> dict[str, Any]:
+        import torch
+
+        picks = self.samples(batch)
+
+        def small(name: str) -> np.ndarray:
+            return np.stack([self.sources[c].ram[name][i] for c, i in picks])
+
+        out: dict[str, Any] = {
+            keys.B_STATE: torch.from_numpy(small("state")),
+            keys.B_ACTION: torch.from_numpy(small("action")),
+            keys.B_ACTION_MASK: torch.from_numpy(small("action_mask")),
+            keys.B_EMBODIMENT: torch.full((len(picks),), self.embodiment_id, dtype=torch.long),
+            keys.B_TASK_INDEX: torch.from_numpy(small("task_index").astype(np.int64)),
+            keys.B_EPISODE_INDEX: torch.from_numpy(small("episode_index").astype(np.int64)),
+            keys.B_FRAME_INDEX: torch.from_numpy(small("frame_index").astype(np.int64)),
+        }
+        logical = self.sources[0].logical
+        for name in self.large_features:
+            stacked = np.stack([s[name] for s in large])
+            tensor = to_torch(stacked, logical[name])
+            if name == VLM_FEATURE:
+                out[keys.B_VL_EMBS] = tensor
+            else:
+                out.setdefault(keys.B_AUX, {})[name] = tensor
+        out.setdefault(keys.B_AUX, {})
+        if self.with_vlm:
+            out[keys.B_VL_MASK] = torch.from_numpy(small("vl_mask"))
+        return out
+
+    @property
+    def large_features(self) -> list[str]:
+        return self.sources[0].large
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        k = self._next
+        for b in range(k, k + self.prefetch + 1):
+            self._submit(b)
+        large = [f.result() for f in self._pending.pop(k)]
+        batch = self._assemble(k, large)
+        self._next = k + 1
+        self.data_wait_s += time.perf_counter() - t0
+        return batch
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "next_batch": self._next,
+            "seed": self.seed,
+            "rank": self.rank,
+            "world_size": self.world_size,
+            "batch_size": self.batch_size,
+            "fingerprints": [s.store.fingerprint for s in self.sources],
+            "weights": self.weights.tolist(),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        mine = self.state_dict()
+        for key in ("seed", "world_size", "batch_size", "fingerprints"):
+            if state[key] != mine[key]:
+                raise UserError(
+                    f"CacheLoader.load_state_dict: {key} was {state[key]!r}, this loader has {mine[key]!r}; "
+                    "resume with the same caches and settings"
+                )
+        if not np.allclose(state["weights"], mine["weights"]):
+            raise UserError(f"CacheLoader.load_state_dict: mixture weights were {state['weights']}, now {mine['weights']}")
+        for futures in self._pending.values():
+            for f in futures:
+                f.cancel()
+        self._pending.clear()
+        self._next = int(state["next_batch"])
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+        self._pending.clear()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass

@@ -1,0 +1,91 @@
+"""`store_status(path)`: done / claimed / failed / pending units, bytes and ETA of a store
+(what `pvi-pipeline status STORE` prints), and `plan_text` for `extract --dry-run`."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+from pvi_pipeline.cache.store import CacheStore
+from pvi_pipeline.schemas.cache import CacheLayout, UnitSpec
+
+
+def _bytes_on_disk(path: Path) -> int:
+    total = 0
+    for dirpath, _dirs, files in os.walk(path):
+        for f in files:
+            try:
+                total += os.stat(os.path.join(dirpath, f)).st_size
+            except FileNotFoundError:
+                pass
+    return total
+
+
+def human_bytes(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB"):
+        if abs(n) < 1000 or unit == "TB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1000
+    return f"{n:.1f} TB"
+
+
+def store_status(path: str | os.PathLike) -> str:
+    """A few lines: unit counts by state, samples, bytes on disk, rate and ETA, failures."""
+    store = CacheStore.open(path)
+    units = store.units()
+    done = store.ledger.done()
+    failed = store.ledger.failed()
+    claimed = store.ledger.claimed()
+    committed = {u.id for u in units if u.id in done}
+    live = {u for u, i in claimed.items() if not i["stale"] and u not in committed}
+    stale = {u for u, i in claimed.items() if i["stale"] and u not in committed}
+    bad = {u for u in failed if u not in committed and u not in live}
+    pending = [u for u in units if u.id not in committed and u.id not in live and u.id not in bad]
+    samples_done = sum(done[u]["num_samples"] for u in committed)
+    samples_all = sum(u.num_samples for u in units)
+    lines = [
+        f"cache {store.path}  fingerprint {store.fingerprint}",
+        f"units: {len(committed)} done, {len(live)} claimed, {len(bad)} failed, {len(pending)} pending "
+        f"(of {len(units)}){f'; {len(stale)} stale leases' if stale else ''}",
+        f"samples: {samples_done} / {samples_all} committed; {human_bytes(_bytes_on_disk(store.path))} on disk",
+    ]
+    times = sorted(done[u].get("committed_at", 0) for u in committed)
+    if len(times) >= 2 and samples_done < samples_all:
+        span = times[-1] - times[0]
+        rate = (len(times) - 1) / span if span > 0 else 0.0  # units per second over the run so far
+        left = len(units) - len(committed) - len(bad)
+        eta = left / rate if rate > 0 else float("inf")
+        lines.append(f"rate {rate * 60:.1f} units/min; ETA {eta / 60:.1f} min (last commit {time.time() - times[-1]:.0f} s ago)")
+    for u in sorted(bad):
+        lines.append(f"  failed {u}: {failed[u]['reason']}")
+    for u in sorted(live):
+        info = claimed[u]
+        lines.append(f"  claimed {u}: {info['host']} pid {info['pid']}, renewed {info['age_s']:.0f} s ago")
+    return "\n".join(lines)
+
+
+def plan_text(layout: CacheLayout, units: list[UnitSpec], samples_per_s: float = 100.0) -> str:
+    """The dry-run report: units, samples, bytes per sample per feature, totals, read bandwidth."""
+    n = sum(u.num_samples for u in units)
+    per = layout.bytes_per_sample
+    lines = [
+        f"fingerprint {layout.fingerprint()}",
+        f"units (episodes): {len(units)}; frames: {sum(u.num_frames for u in units)}; "
+        f"samples: {n} (anchor stride {layout.shrink.anchor_stride})",
+        "bytes per sample:",
+    ]
+    for name, f in sorted(layout.features.items(), key=lambda kv: -kv[1].bytes_per_sample):
+        lines.append(
+            f"  {name:<14} {f.logical_dtype:<9} {str(f.shape):<18} {human_bytes(f.bytes_per_sample):>10}"
+            f"   {'1 chunk file per sample' if f.large else '1 shard per episode'}"
+        )
+    lines += [
+        f"  {'total':<14} {'':<9} {'':<18} {human_bytes(per):>10}",
+        f"total: {human_bytes(per * n)} uncompressed"
+        + (" (blosc-zstd1 saves ~1.2x fp16 / ~1.4-1.8x bf16)" if layout.compress else ""),
+        f"a trainer reading {samples_per_s:.0f} samples/s needs {human_bytes(per * samples_per_s)}/s of random reads",
+        "shrink options: --anchor-stride K divides samples by K; --pool P divides spatial tokens by P^2;"
+        " --last-tubelet-only keeps 1 of T/2 V-JEPA2 time slots",
+    ]
+    return "\n".join(lines)

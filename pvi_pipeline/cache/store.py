@@ -1,0 +1,369 @@
+"""`CacheStore`: the Zarr v3 feature store (layout in `docs/cache_format.md`).
+
+    cache.zarr/
+      zarr.json                   root group; attributes = CacheLayout + fingerprint + stats
+      <feature>/                  one group per feature (encoder names, vl_embs, state, ...)
+        ep_<unit>/                one array per (feature, unit): [num_samples, *shape]
+        .tmp-ep_<unit>-<uuid>/    a unit being written (renamed to ep_<unit> on commit)
+      _ledger/                    units, leases, done / failed markers (see ledger.py)
+      manifest.parquet            one row per committed sample, rebuilt from the done markers
+
+Create-then-fill: `CacheStore.create` (the coordinator, once) builds the whole hierarchy in a
+temporary sibling folder and renames it into place, so concurrent creators cannot interleave
+(zarr's own creation is check-then-write; reference zarr_cache_bench.md §4.5). Workers only add
+their own `ep_<unit>` arrays, each written in a temp folder, fsynced and renamed: two workers never
+write the same file, and a reader never sees half a unit.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pvi_pipeline.cache.ledger import LEDGER_DIR, Ledger, Lease
+from pvi_pipeline.errors import UserError
+from pvi_pipeline.schemas.cache import SCHEMA_VERSION, CacheLayout, FeatureSpec, UnitSpec
+
+MANIFEST = "manifest.parquet"
+BF16_NAN_BITS = 0x7FC0
+
+
+class LeaseLost(RuntimeError):
+    """Another worker took over this unit's lease: this worker must not commit it."""
+
+
+def array_name(unit: str) -> str:
+    return f"ep_{unit}"
+
+
+def _fill_value(dtype: str) -> Any:
+    # NaN where the dtype has one, so a never-written chunk cannot pass for data (§4.6).
+    if dtype == "uint16":
+        return BF16_NAN_BITS
+    if dtype.startswith("float"):
+        return float("nan")
+    if dtype == "bool":
+        return False
+    return -1
+
+
+def _fsync_tree(folder: Path) -> None:
+    """fsync every file and folder below `folder` (zarr itself never fsyncs; §4.1)."""
+    for dirpath, _dirs, files in os.walk(folder):
+        for name in files:
+            fd = os.open(os.path.join(dirpath, name), os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        _fsync_dir(Path(dirpath))
+
+
+def _fsync_dir(folder: Path) -> None:
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class CacheStore:
+    """An opened store. Use `CacheStore.create(...)` (coordinator) or `CacheStore.open(path)`.
+
+    Attributes: `.path`, `.layout` (CacheLayout), `.fingerprint`, `.encoders` (name -> spec dict),
+    `.vlm`, `.window` (spec dict), `.stats` ({"state": {...}, "action": {...}}),
+    `.features` ({name: (shape, logical dtype)}), `.ledger`.
+    """
+
+    def __init__(self, path: Path, attrs: dict[str, Any], lease_timeout_s: float = 600.0):
+        self.path = Path(path)
+        self.attrs = attrs
+        layout_keys = set(CacheLayout.model_fields)
+        self.layout = CacheLayout.model_validate({k: v for k, v in attrs.items() if k in layout_keys})
+        self.fingerprint: str = attrs["fingerprint"]
+        self.stats: dict[str, dict[str, list[float]]] = attrs["stats"]
+        self.ledger = Ledger(self.path, timeout_s=lease_timeout_s)
+
+    # -- constructors ------------------------------------------------------------------------
+
+    @classmethod
+    def create(
+        cls,
+        path: str | os.PathLike,
+        layout: CacheLayout,
+        stats: dict[str, dict[str, list[float]]],
+        units: list[UnitSpec],
+        *,
+        overwrite: bool = False,
+        lease_timeout_s: float = 600.0,
+    ) -> CacheStore:
+        """Create the store (or open it if it exists with the same fingerprint).
+
+        A store with another fingerprint is refused (UserError) unless `overwrite`, which deletes
+        it first. Safe against concurrent creators: the first rename wins, the others open it.
+        """
+        import zarr
+
+        path = Path(path)
+        if path.exists() and any(path.iterdir()):
+            if overwrite:
+                shutil.rmtree(path)
+            else:
+                store = cls.open(path, lease_timeout_s=lease_timeout_s)
+                store._check_fingerprint(layout.fingerprint())
+                return store
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.parent / f".{path.name}.creating-{uuid.uuid4().hex[:12]}"
+        attrs = layout.model_dump(mode="json") | {"fingerprint": layout.fingerprint(), "stats": stats}
+        root = zarr.open_group(str(tmp), mode="w-", zarr_format=3, attributes=attrs)
+        for name in layout.features:
+            root.create_group(name)
+        Ledger.initialize(tmp, [u.model_dump() for u in units])
+        _write_manifest(tmp, [])
+        _fsync_tree(tmp)
+        try:
+            os.rename(tmp, path)
+        except OSError:
+            shutil.rmtree(tmp, ignore_errors=True)  # someone else created it first
+            store = cls.open(path, lease_timeout_s=lease_timeout_s)
+            store._check_fingerprint(layout.fingerprint())
+            return store
+        return cls(path, attrs, lease_timeout_s)
+
+    @classmethod
+    def open(cls, path: str | os.PathLike, lease_timeout_s: float = 600.0) -> CacheStore:
+        """Open an existing store; checks that it is a pvi cache of a schema version we read."""
+        import zarr
+
+        path = Path(path)
+        if not (path / "zarr.json").exists():
+            raise UserError(f"{path}: not a feature cache (no zarr.json). Create it with `pvi-pipeline extract`.")
+        attrs = dict(zarr.open_group(str(path), mode="r").attrs)
+        version = attrs.get("schema_version")
+        if version != SCHEMA_VERSION or "fingerprint" not in attrs:
+            raise UserError(
+                f"{path}: cache schema version {version!r}, this pvi-pipeline reads version {SCHEMA_VERSION}; "
+                "re-extract it (extract --overwrite)"
+            )
+        return cls(path, attrs, lease_timeout_s)
+
+    def _check_fingerprint(self, expected: str) -> None:
+        if self.fingerprint != expected:
+            raise UserError(
+                f"{self.path}: the store was made with other settings (fingerprint {self.fingerprint}, "
+                f"these settings give {expected}: datasets, encoders, window, anchor stride, dtype or codec "
+                "differ). Use another --out, or --overwrite to delete it and start again."
+            )
+
+    # -- reading -----------------------------------------------------------------------------
+
+    @property
+    def encoders(self) -> dict[str, dict[str, Any]]:
+        return self.layout.encoders
+
+    @property
+    def vlm(self) -> dict[str, Any]:
+        return self.layout.vlm
+
+    @property
+    def window(self) -> dict[str, Any]:
+        return self.layout.window
+
+    @property
+    def features(self) -> dict[str, tuple[tuple[int, ...], str]]:
+        return {n: (tuple(f.shape), f.logical_dtype) for n, f in self.layout.features.items()}
+
+    def units(self) -> list[UnitSpec]:
+        return [UnitSpec.model_validate(u) for u in self.ledger.units()]
+
+    def array(self, feature: str, unit: str, mode: str = "r"):
+        """The zarr array of one (feature, unit): shape [num_samples, *shape], stored dtype."""
+        import zarr
+
+        return zarr.open_array(str(self.path / feature / array_name(unit)), mode=mode)
+
+    def read_unit(self, unit: str, features: list[str] | None = None) -> dict[str, np.ndarray]:
+        """All samples of one committed unit, stored dtypes (bf16 as uint16 bits)."""
+        names = features if features is not None else list(self.layout.features)
+        return {n: self.array(n, unit)[...] for n in names}
+
+    def manifest(self):
+        """pyarrow.Table of committed samples: unit, dataset_index, episode_index, frame_index,
+        task_index, sample (row inside the unit's arrays). Only these may be read."""
+        import pyarrow.parquet as pq
+
+        return pq.read_table(self.path / MANIFEST)
+
+    def is_committed(self, unit: str) -> bool:
+        """A unit is committed iff its done marker exists and every feature array is in place."""
+        return self.ledger.is_done(unit) and all(
+            (self.path / n / array_name(unit) / "zarr.json").exists() for n in self.layout.features
+        )
+
+    # -- writing (workers) -------------------------------------------------------------------
+
+    def clear_unit(self, unit: str) -> None:
+        """Remove every trace of an uncommitted unit (temp folders, unmarked arrays). Call only
+        while holding the unit's lease."""
+        if self.ledger.is_done(unit):
+            return
+        for name in self.layout.features:
+            folder = self.path / name
+            for entry in os.listdir(folder):
+                if entry == array_name(unit) or entry.startswith(f".tmp-{array_name(unit)}-"):
+                    shutil.rmtree(folder / entry, ignore_errors=True)
+
+    def write_unit(
+        self,
+        unit: UnitSpec,
+        arrays: dict[str, np.ndarray],
+        *,
+        lease: Lease | None = None,
+        extra: dict[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """Write, publish and mark one unit. `arrays`: feature -> [num_samples, *shape] in the
+        stored dtype. Returns the done marker. Raises LeaseLost if `lease` was taken over."""
+        import zarr
+        from zarr.codecs import BloscCodec
+
+        specs = self.layout.features
+        missing = set(specs) - set(arrays)
+        if missing or set(arrays) - set(specs):
+            raise ValueError(f"unit {unit.id}: features {sorted(arrays)} do not match the store's {sorted(specs)}")
+        for name, spec in specs.items():
+            a = arrays[name]
+            want = (unit.num_samples, *spec.shape)
+            if tuple(a.shape) != want or str(a.dtype) != spec.dtype:
+                raise ValueError(
+                    f"unit {unit.id}, feature {name}: got {a.dtype}{list(a.shape)}, expected {spec.dtype}{list(want)}"
+                )
+
+        self.clear_unit(unit.id)
+        compressors = (
+            [BloscCodec(cname="zstd", clevel=1, shuffle="shuffle", typesize=2, blocksize=1 << 20)]
+            if self.layout.compress
+            else None
+        )
+        tmps: dict[str, Path] = {}
+        try:
+            for name, spec in specs.items():
+                tmp = self.path / name / f".tmp-{array_name(unit.id)}-{uuid.uuid4().hex[:12]}"
+                tmps[name] = tmp
+                data = arrays[name]
+                per_sample = (1, *spec.shape)
+                arr = zarr.create_array(
+                    store=str(tmp),
+                    shape=data.shape,
+                    chunks=per_sample,
+                    # small features: the whole episode in one shard file, written in one call
+                    shards=None if spec.large else data.shape,
+                    dtype=spec.dtype,
+                    fill_value=_fill_value(spec.dtype),
+                    compressors=compressors if spec.large else None,
+                    chunk_key_encoding={"name": "default", "separator": "."},
+                    attributes={"logical_dtype": spec.logical_dtype, "unit": unit.id},
+                    config={"write_empty_chunks": True},
+                    zarr_format=3,
+                )
+                arr[...] = data
+            for tmp in tmps.values():
+                _fsync_tree(tmp)
+            if lease is not None and not lease.is_current():
+                raise LeaseLost(f"unit {unit.id}: lease taken over by another worker")
+            for name, tmp in tmps.items():
+                os.rename(tmp, self.path / name / array_name(unit.id))
+            for name in tmps:
+                _fsync_dir(self.path / name)
+        except BaseException:
+            for tmp in tmps.values():
+                shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        marker = {
+            "unit": unit.id,
+            "dataset_index": unit.dataset_index,
+            "episode_index": unit.episode_index,
+            "num_samples": unit.num_samples,
+            "frame_index": [int(i) for i in arrays["frame_index"]],
+            "task_index": [int(i) for i in arrays["task_index"]],
+            "bytes": int(sum(a.nbytes for a in arrays.values())),
+            "committed_at": time.time(),
+            "fingerprint": self.fingerprint,
+        } | (extra or {})
+        self.ledger.mark_done(unit.id, marker)
+        return marker
+
+    def rebuild_manifest(self):
+        """Regenerate manifest.parquet from the done markers (never appended; §4.7)."""
+        order = {u.id: i for i, u in enumerate(self.units())}
+        markers = [
+            m for uid, m in self.ledger.done().items() if uid in order and self.is_committed(uid)
+        ]
+        markers.sort(key=lambda m: order[m["unit"]])
+        return _write_manifest(self.path, markers)
+
+    def sweep_litter(self, min_age_s: float = 60.0) -> int:
+        """Remove temp files/folders of units nobody holds (killed writers). Returns the count."""
+        removed = 0
+        now = time.time()
+        claimed = {u for u, info in self.ledger.claimed().items() if not info["stale"]}
+        for name in self.layout.features:
+            folder = self.path / name
+            for entry in os.listdir(folder):
+                if entry.startswith(".tmp-ep_"):
+                    unit = entry[len(".tmp-ep_") : entry.rindex("-")]
+                    if unit not in claimed:
+                        shutil.rmtree(folder / entry, ignore_errors=True)
+                        removed += 1
+        for dirpath, _dirs, files in os.walk(self.path / LEDGER_DIR):
+            for f in files:
+                p = Path(dirpath) / f
+                if f.endswith(".tmp") and now - p.stat().st_mtime > min_age_s:
+                    p.unlink(missing_ok=True)
+                    removed += 1
+        return removed
+
+
+def _write_manifest(root: Path, markers: list[dict[str, Any]]):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    cols: dict[str, list] = {k: [] for k in ("unit", "dataset_index", "episode_index", "frame_index", "task_index", "sample")}
+    for m in markers:
+        n = m["num_samples"]
+        cols["unit"] += [m["unit"]] * n
+        cols["dataset_index"] += [m["dataset_index"]] * n
+        cols["episode_index"] += [m["episode_index"]] * n
+        cols["frame_index"] += m["frame_index"]
+        cols["task_index"] += m["task_index"]
+        cols["sample"] += list(range(n))
+    schema = pa.schema(
+        [
+            ("unit", pa.string()),
+            ("dataset_index", pa.int32()),
+            ("episode_index", pa.int64()),
+            ("frame_index", pa.int64()),
+            ("task_index", pa.int64()),
+            ("sample", pa.int64()),
+        ]
+    )
+    table = pa.table(cols, schema=schema)
+    tmp = root / f".{MANIFEST}.{uuid.uuid4().hex}.tmp"
+    pq.write_table(table, tmp)
+    os.replace(tmp, root / MANIFEST)
+    return table
+
+
+def feature_spec_for(name: str, shape: tuple[int, ...], logical_dtype: str, source: str) -> FeatureSpec:
+    """A FeatureSpec with the stored dtype (bf16 -> uint16 bits) and the chunking by source:
+    encoder and VLM features (MBs per sample at paper sizes) get one chunk file per sample, the
+    data arrays (state, action, masks, indices: bytes per sample) one shard per episode."""
+    stored = "uint16" if logical_dtype == "bfloat16" else logical_dtype
+    return FeatureSpec(
+        name=name, shape=list(shape), dtype=stored, logical_dtype=logical_dtype, large=source != "data", source=source
+    )

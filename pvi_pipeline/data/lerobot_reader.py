@@ -1,0 +1,367 @@
+"""Read LeRobot v3.0 and v2.1 datasets into `Episode`s, validating as it goes.
+
+Each episode is located through the episode metadata (v3.0 `meta/episodes/*.parquet`, v2.1
+`meta/episodes.jsonl` + path templates); its rows come from one parquet read and every camera's
+frames from one sequential decode of the episode's time range (reference §4.2). Every problem
+raises `DatasetError(file, episode, field, reason)`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pvi_pipeline.data import lerobot_format as fmt
+from pvi_pipeline.data.episode import Episode
+from pvi_pipeline.data.lerobot_format import DatasetError
+from pvi_pipeline.data.video import VideoError, read_video
+from pvi_pipeline.schemas.keys import ACTION, IMAGE_PREFIX, OBS_STATE
+
+# LeRobot's default tolerance between a row's timestamp and its video frame's.
+TOLERANCE_S = 1e-4
+
+
+@dataclass
+class EpisodeLocation:
+    """Where one episode's rows and frames live. videos: key -> (path, from_s, to_s or None)."""
+
+    index: int
+    length: int
+    tasks: list[str]
+    data_path: Path
+    videos: dict[str, tuple[Path, float, float | None]]
+
+
+@dataclass
+class DatasetInfo:
+    """An opened dataset: metadata only, nothing decoded.
+
+    views are camera names (feature key without `observation.images.`), in info.json order.
+    seeds maps episode index -> the sim seed that produced it (from `meta/pvi_seeds.json`, when
+    the dataset was written by `pvi-pipeline demos`).
+    """
+
+    root: Path
+    version: str
+    fps: float
+    episodes: list[int]
+    tasks: dict[int, str]
+    views: list[str]
+    num_frames: int
+    identity: str
+    features: dict = field(default_factory=dict, repr=False)
+    locations: dict[int, EpisodeLocation] = field(default_factory=dict, repr=False)
+    seeds: dict[int, int] = field(default_factory=dict, repr=False)
+
+    def video_key(self, view: str) -> str:
+        return self._view_keys()[view]
+
+    def _view_keys(self) -> dict[str, str]:
+        keys = [k for k, f in self.features.items() if f.get("dtype") == "video"]
+        return {k.removeprefix(IMAGE_PREFIX): k for k in keys}
+
+    @property
+    def lengths(self) -> dict[int, int]:
+        return {i: loc.length for i, loc in self.locations.items()}
+
+
+# ---------------------------------------------------------------------------- open
+
+
+def _read_info(root: Path) -> dict:
+    path = root / "meta" / "info.json"
+    if not path.is_file():
+        raise DatasetError(
+            path, None, "info.json", "missing: not a LeRobot dataset (or its writer never finalized)"
+        )
+    try:
+        info = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise DatasetError(path, None, "info.json", f"invalid JSON ({err})") from err
+    for key in ("codebase_version", "fps", "features"):
+        if key not in info:
+            raise DatasetError(path, None, key, "missing from info.json")
+    return info
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    if not path.is_file():
+        raise DatasetError(path, None, path.name, "missing")
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def _tasks_v30(root: Path) -> dict[int, str]:
+    path = root / "meta" / "tasks.parquet"
+    if not path.is_file():
+        raise DatasetError(path, None, "tasks", "missing")
+    table = pq.read_table(path)
+    names = table.column_names
+    # The task string is the pandas index: a column named "task" or "__index_level_0__".
+    task_col = "task" if "task" in names else next((n for n in names if n.startswith("__index_level")), None)
+    if task_col is None or "task_index" not in names:
+        raise DatasetError(path, None, "task_index", f"expected columns task/task_index, found {names}")
+    return dict(zip(table.column("task_index").to_pylist(), table.column(task_col).to_pylist(), strict=True))
+
+
+def _locations_v30(root: Path, info: dict, video_keys: list[str]) -> dict[int, EpisodeLocation]:
+    files = sorted((root / "meta" / "episodes").glob("*/*.parquet"))
+    if not files:
+        raise DatasetError(root / "meta" / "episodes", None, "episodes", "no episode metadata parquet files")
+    locs: dict[int, EpisodeLocation] = {}
+    for path in files:
+        schema = pq.read_schema(path)
+        cols = [c for c in schema.names if not c.startswith("stats/")]
+        need = ["episode_index", "length", "data/chunk_index", "data/file_index"]
+        need += [
+            f"videos/{k}/{c}"
+            for k in video_keys
+            for c in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")
+        ]
+        for col in need:
+            if col not in cols:
+                raise DatasetError(path, None, col, "column missing from episode metadata")
+        for row in pq.read_table(path, columns=cols).to_pylist():
+            ep = int(row["episode_index"])
+            data = root / info["data_path"].format(
+                chunk_index=row["data/chunk_index"], file_index=row["data/file_index"]
+            )
+            videos = {}
+            for k in video_keys:
+                vpath = root / info["video_path"].format(
+                    video_key=k,
+                    chunk_index=row[f"videos/{k}/chunk_index"],
+                    file_index=row[f"videos/{k}/file_index"],
+                )
+                videos[k] = (
+                    vpath,
+                    float(row[f"videos/{k}/from_timestamp"]),
+                    float(row[f"videos/{k}/to_timestamp"]),
+                )
+            locs[ep] = EpisodeLocation(ep, int(row["length"]), list(row.get("tasks") or []), data, videos)
+    return locs
+
+
+def _locations_v21(root: Path, info: dict, video_keys: list[str]) -> dict[int, EpisodeLocation]:
+    chunks = int(info.get("chunks_size", fmt.CHUNKS_SIZE))
+    locs: dict[int, EpisodeLocation] = {}
+    for row in _read_jsonl(root / "meta" / "episodes.jsonl"):
+        ep = int(row["episode_index"])
+        chunk = ep // chunks
+        data = root / info["data_path"].format(episode_chunk=chunk, episode_index=ep)
+        videos = {
+            k: (
+                root / info["video_path"].format(episode_chunk=chunk, video_key=k, episode_index=ep),
+                0.0,
+                None,
+            )
+            for k in video_keys
+        }
+        locs[ep] = EpisodeLocation(ep, int(row["length"]), list(row.get("tasks") or []), data, videos)
+    return locs
+
+
+def _identity(root: Path, info: dict, locs: dict[int, EpisodeLocation]) -> str:
+    """Hash of info.json, the episode metadata and the size of every data/video file.
+
+    Cheap (no decoding), and it changes when an episode is added, removed or rewritten with a
+    different size; it does not change when the folder is copied elsewhere.
+    """
+    h = hashlib.sha256()
+    h.update(json.dumps(info, sort_keys=True).encode())
+    for ep in sorted(locs):
+        loc = locs[ep]
+        paths = [loc.data_path, *(v[0] for v in loc.videos.values())]
+        sizes = [p.stat().st_size if p.exists() else -1 for p in paths]
+        entry = [ep, loc.length, loc.tasks, [str(p.relative_to(root)) for p in paths], sizes]
+        entry.append([[v[1], v[2]] for v in loc.videos.values()])
+        h.update(json.dumps(entry).encode())
+    return h.hexdigest()[:16]
+
+
+def open_dataset(path: str | Path) -> DatasetInfo:
+    """Open a v3.0 or v2.1 LeRobot dataset folder: metadata only, nothing decoded."""
+    if isinstance(path, DatasetInfo):
+        return path
+    root = Path(path)
+    if not root.is_dir():
+        raise DatasetError(root, None, None, "dataset folder not found")
+    info = _read_info(root)
+    version = str(info["codebase_version"])
+    features = info["features"]
+    video_keys = [k for k, f in features.items() if f.get("dtype") == "video"]
+    if version.startswith("v3"):
+        tasks = _tasks_v30(root)
+        locs = _locations_v30(root, info, video_keys)
+    elif version.startswith("v2"):
+        tasks = {int(r["task_index"]): r["task"] for r in _read_jsonl(root / "meta" / "tasks.jsonl")}
+        locs = _locations_v21(root, info, video_keys)
+    else:
+        raise DatasetError(
+            root / "meta" / "info.json",
+            None,
+            "codebase_version",
+            f"unsupported version {version!r} (v2.1 or v3.0)",
+        )
+    seeds: dict[int, int] = {}
+    seeds_path = root / fmt.SEEDS_FILE
+    if seeds_path.is_file():
+        for row in json.loads(seeds_path.read_text()).get("episodes", []):
+            if row.get("seed") is not None:
+                seeds[int(row["episode_index"])] = int(row["seed"])
+    fps = float(info["fps"])
+    if fps <= 0:
+        raise DatasetError(root / "meta" / "info.json", None, "fps", f"must be > 0, got {fps}")
+    return DatasetInfo(
+        root=root,
+        version=version,
+        fps=fps,
+        episodes=sorted(locs),
+        tasks=tasks,
+        views=[k.removeprefix(IMAGE_PREFIX) for k in video_keys],
+        num_frames=sum(loc.length for loc in locs.values()),
+        identity=_identity(root, info, locs),
+        features=features,
+        locations=locs,
+        seeds=seeds,
+    )
+
+
+# ---------------------------------------------------------------------------- load
+
+
+def _vector(table: pa.Table, name: str, dim: int, path: Path, ep: int) -> np.ndarray:
+    col = table.column(name).combine_chunks()
+    if (
+        pa.types.is_fixed_size_list(col.type)
+        or pa.types.is_list(col.type)
+        or pa.types.is_large_list(col.type)
+    ):
+        flat = col.flatten().to_numpy(zero_copy_only=False)
+        if len(flat) != len(col) * dim:
+            raise DatasetError(path, ep, name, f"rows are not all of length {dim} (feature shape [{dim}])")
+        arr = flat.reshape(len(col), dim)
+    else:
+        if dim != 1:
+            raise DatasetError(path, ep, name, f"scalar column but feature shape is [{dim}]")
+        arr = col.to_numpy(zero_copy_only=False).reshape(-1, 1)
+    arr = arr.astype(np.float32)
+    if not np.isfinite(arr).all():
+        bad = int(np.argwhere(~np.isfinite(arr))[0][0])
+        raise DatasetError(path, ep, name, f"NaN or inf at frame {bad}")
+    return arr
+
+
+def _read_rows(info: DatasetInfo, loc: EpisodeLocation) -> pa.Table:
+    path = loc.data_path
+    if not path.is_file():
+        raise DatasetError(path, loc.index, "data", "data parquet file not found")
+    try:
+        names = pq.read_schema(path).names
+        for col in (OBS_STATE, ACTION, "timestamp"):
+            if col not in names:
+                raise DatasetError(path, loc.index, col, f"column missing from data parquet (has {names})")
+        if "episode_index" in names:
+            table = pq.read_table(path, filters=[("episode_index", "=", loc.index)])
+        else:
+            table = pq.read_table(path)
+    except (pa.ArrowException, OSError) as err:
+        raise DatasetError(path, loc.index, "data", f"cannot read parquet ({err})") from err
+    if "frame_index" in table.column_names:
+        table = table.sort_by("frame_index")
+    return table
+
+
+def load_episode(
+    path: str | Path | DatasetInfo, episode_index: int, tolerance_s: float = TOLERANCE_S
+) -> Episode:
+    """Load one episode: rows from its parquet, every view's frames decoded once (one pass each).
+
+    Checks: columns present, lengths (rows vs metadata vs frames, state vs action), finite
+    state/action, strictly increasing timestamps, each frame's video time within `tolerance_s`
+    of its row's timestamp.
+    """
+    info = open_dataset(path)
+    if episode_index not in info.locations:
+        raise DatasetError(
+            info.root, episode_index, "episode_index", f"no such episode (dataset has {len(info.episodes)})"
+        )
+    loc = info.locations[episode_index]
+    table = _read_rows(info, loc)
+    dpath, ep = loc.data_path, loc.index
+    n = table.num_rows
+    if n == 0:
+        raise DatasetError(dpath, ep, "episode_index", "no rows for this episode")
+    if n != loc.length:
+        raise DatasetError(dpath, ep, "length", f"{n} rows but episode metadata says length {loc.length}")
+
+    state_dim = int(info.features.get(OBS_STATE, {}).get("shape", [0])[0])
+    action_dim = int(info.features.get(ACTION, {}).get("shape", [0])[0])
+    state = _vector(table, OBS_STATE, state_dim, dpath, ep)
+    action = _vector(table, ACTION, action_dim, dpath, ep)
+    if len(state) != len(action):  # unreachable with one table; kept for clarity of the contract
+        raise DatasetError(dpath, ep, ACTION, f"{len(action)} actions for {len(state)} states")
+    timestamp = table.column("timestamp").to_numpy().astype(np.float32)
+    if not np.isfinite(timestamp).all():
+        raise DatasetError(dpath, ep, "timestamp", "NaN or inf")
+    steps = np.diff(timestamp.astype(np.float64))
+    if (steps <= 0).any():
+        bad = int(np.argmax(steps <= 0)) + 1
+        raise DatasetError(dpath, ep, "timestamp", f"not strictly increasing at frame {bad}")
+
+    task_index = int(table.column("task_index")[0].as_py()) if "task_index" in table.column_names else 0
+    task = info.tasks.get(task_index, loc.tasks[0] if loc.tasks else "")
+
+    frames: dict[str, np.ndarray] = {}
+    for view, key in info._view_keys().items():
+        vpath, from_s, to_s = loc.videos[key]
+        if not vpath.is_file():
+            raise DatasetError(vpath, ep, key, "video file not found")
+        try:
+            video = read_video(vpath, from_s, to_s, tolerance_s)
+        except VideoError as err:
+            raise DatasetError(vpath, ep, key, f"corrupt or truncated video: {err.reason}") from err
+        if len(video.frames) != n:
+            raise DatasetError(
+                vpath, ep, key, f"{len(video.frames)} video frames but {n} parquet rows (truncated video?)"
+            )
+        drift = np.abs((video.timestamps - from_s) - timestamp.astype(np.float64))
+        if drift.max() > tolerance_s:
+            bad = int(np.argmax(drift))
+            raise DatasetError(
+                vpath,
+                ep,
+                key,
+                f"frame {bad} is {drift[bad]:.6f} s from its row timestamp (tolerance {tolerance_s})",
+            )
+        shape = info.features[key].get("shape")
+        if shape and list(video.frames.shape[1:]) != [int(s) for s in shape]:
+            raise DatasetError(
+                vpath, ep, key, f"frames are {list(video.frames.shape[1:])}, info.json says {shape}"
+            )
+        frames[view] = video.frames
+
+    return Episode(
+        index=ep,
+        task=task,
+        fps=info.fps,
+        frames=frames,
+        state=state,
+        action=action,
+        timestamp=timestamp,
+        task_index=task_index,
+        source=str(info.root),
+    )
+
+
+def iter_episodes(path: str | Path | DatasetInfo, episodes: list[int] | None = None) -> Iterator[Episode]:
+    """Yield `load_episode` for each episode (all, in index order, by default)."""
+    info = open_dataset(path)
+    for ep in info.episodes if episodes is None else episodes:
+        yield load_episode(info, ep)

@@ -1,0 +1,167 @@
+"""Lookup: preset name or local HF folder -> loaded frozen encoder, or its spec without weights."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import torch
+
+# Importing the encoder modules registers their classes in ENCODER_CLASSES.
+from pvi_pipeline.encoders import dinov2, vjepa2  # noqa: F401
+from pvi_pipeline.encoders.base import ENCODER_CLASSES, FrozenEncoder
+from pvi_pipeline.encoders.presets import (
+    PRESETS,
+    VLM_PRESET_NAMES,
+    checkpoint_dir,
+    list_presets,
+    quiet_transformers,
+    read_config,
+    tiny_preset_dir,
+)
+from pvi_pipeline.encoders.spec import EncoderSpec, identity_hash, weights_digest
+from pvi_pipeline.errors import UserError
+
+# Config fields a real checkpoint must agree on with the preset it is loaded as.
+_GEOMETRY_KEYS = ("model_type", "hidden_size", "num_hidden_layers", "patch_size", "crop_size", "tubelet_size")
+
+
+def _encoder_class(model_type: str, where: str) -> type[FrozenEncoder]:
+    try:
+        return ENCODER_CLASSES[model_type]
+    except KeyError:
+        raise UserError(
+            f"{where}: model_type {model_type!r} is not a supported encoder "
+            f"(supported: {sorted(ENCODER_CLASSES)})"
+        ) from None
+
+
+def _unknown_name(name: str) -> UserError:
+    return UserError(
+        f"encoder {name!r}: not a preset and not a local folder. Presets: {', '.join(list_presets())}"
+    )
+
+
+def default_dtype(device: torch.device, tiny: bool) -> torch.dtype:
+    """float32 for tiny presets and on CPU; bfloat16 for real checkpoints on CUDA."""
+    return torch.bfloat16 if device.type == "cuda" and not tiny else torch.float32
+
+
+def resolve_folder(name: str, checkpoint: str | Path | None = None, home: str | Path | None = None) -> tuple[Path, str]:
+    """(folder holding config.json + weights, preset name or "") for a preset or a local folder."""
+    if name in PRESETS:
+        preset = PRESETS[name]
+        folder = tiny_preset_dir(name, home) if preset.tiny else checkpoint_dir(preset, checkpoint)
+        return folder, name
+    if Path(name).is_dir():
+        return Path(name), ""
+    raise _unknown_name(name)
+
+
+def _check_matches_preset(config: dict[str, Any], preset_name: str, folder: Path) -> None:
+    known = PRESETS[preset_name].config
+    for key in _GEOMETRY_KEYS:
+        if key in known and key in config and config[key] != known[key]:
+            raise UserError(
+                f"{folder / 'config.json'}: field {key!r} is {config[key]!r} but preset {preset_name!r} "
+                f"expects {known[key]!r}; pass the folder itself as the encoder name to use it as is"
+            )
+
+
+def load_encoder(
+    name: str,
+    *,
+    checkpoint: str | Path | None = None,
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype | None = None,
+    pool: int = 1,
+    last_tubelet_only: bool = False,
+    home: str | Path | None = None,
+) -> FrozenEncoder:
+    """A frozen encoder in eval mode on `device`.
+
+    name:       a preset (`list_presets()`) or a local HF folder (model type read from config.json)
+    checkpoint: local folder with the weights of a real preset (else $PVI_CHECKPOINT_DIR/<name>)
+    dtype:      default float32, bfloat16 for real checkpoints on CUDA
+    pool:       average-pool the patch grid pool x pool (fewer tokens to cache)
+    last_tubelet_only: V-JEPA2: keep only the newest tubelet's tokens
+    home:       pvi_pipeline cache root for tiny presets (default $PVI_HOME or ~/.cache/pvi_pipeline)
+    """
+    if name in VLM_PRESET_NAMES:
+        raise UserError(f"encoder {name!r} is a VLM preset; load it with load_vlm({name!r})")
+    folder, preset_name = resolve_folder(name, checkpoint, home)
+    config = read_config(folder)
+    cls = _encoder_class(config["model_type"], str(folder / "config.json"))
+    cls.check_options(pool, last_tubelet_only)
+    if preset_name:
+        _check_matches_preset(config, preset_name, folder)
+    device = torch.device(device)
+    tiny = bool(preset_name) and PRESETS[preset_name].tiny
+    dtype = dtype or default_dtype(device, tiny)
+    with quiet_transformers():
+        model = cls.load_model(folder, dtype).to(device)
+    spec_fields = dict(
+        preset=preset_name,
+        checkpoint=str(folder.resolve()),
+        out_dtype=str(dtype).removeprefix("torch."),
+        pool=pool,
+        last_tubelet_only=last_tubelet_only,
+        num_params=sum(p.numel() for p in model.parameters()),
+    )
+    probe = cls.make_spec(config, identity="", **spec_fields)
+    identity = identity_hash(
+        probe.model_type,
+        config,
+        weights_digest(folder),
+        probe.preprocessing,
+        pool=pool,
+        last_tubelet_only=last_tubelet_only,
+        encoder=cls.name,
+    )
+    return cls(model, cls.make_spec(config, identity=identity, **spec_fields))
+
+
+def spec_from_preset(
+    name: str,
+    *,
+    dtype: str | None = None,
+    pool: int = 1,
+    last_tubelet_only: bool = False,
+) -> Any:
+    """The spec of a preset or local folder from its config alone: no weights are read.
+
+    Parameter counts come from the model built on the meta device. `identity` is "" (the weights
+    are unknown). dtype: output dtype name; default "float32" for tiny presets, "bfloat16" for
+    the paper presets (their GPU setting). VLM presets return a `VLMSpec`.
+    """
+    if name in VLM_PRESET_NAMES:
+        from pvi_pipeline.encoders.vlm import vlm_spec_from_preset
+
+        return vlm_spec_from_preset(name, dtype=dtype)
+    if name in PRESETS:
+        preset = PRESETS[name]
+        config, tiny, where = dict(preset.config), preset.tiny, f"preset {name!r}"
+    elif Path(name).is_dir():
+        config, tiny, where = read_config(Path(name)), False, str(Path(name) / "config.json")
+        if config["model_type"] == "pvi_eagle_vlm":
+            from pvi_pipeline.encoders.vlm import vlm_spec_from_preset
+
+            return vlm_spec_from_preset(name, dtype=dtype)
+    else:
+        raise _unknown_name(name)
+    cls = _encoder_class(config["model_type"], where)
+    cls.check_options(pool, last_tubelet_only)
+    meta = cls.build_meta_model(config)
+    return cls.make_spec(
+        config,
+        preset=name if name in PRESETS else "",
+        checkpoint="",
+        identity="",
+        out_dtype=dtype or ("float32" if tiny else "bfloat16"),
+        pool=pool,
+        last_tubelet_only=last_tubelet_only,
+        num_params=sum(p.numel() for p in meta.parameters()),
+    )
+
+
+__all__ = ["EncoderSpec", "load_encoder", "spec_from_preset", "list_presets", "resolve_folder"]

@@ -1,0 +1,89 @@
+"""EvalConfig: the resolved settings of one eval, saved as `<out>/eval_config.json`."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from pvi_pipeline.errors import UserError
+
+EVAL_CONFIG_FILE = "eval_config.json"
+
+# Measured sweep (docs/benchmarks.md, bench/bench_eval.py): executing 8 of the 16 predicted
+# actions before re-planning halves policy calls against 4 while keeping closed-loop feedback.
+DEFAULT_ACTION_STEPS = 8
+
+# Fields that only change how the work is run, not its results: they may differ on resume.
+_EXECUTION_FIELDS = {"workers", "scheduler", "episodes", "progress"}
+
+
+class EvalConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    out: str = Field(description="output folder (eval_config.json, rollouts.parquet, eval_info.json, videos/)")
+    tasks: list[str] = Field(min_length=1, description="sim task names (pvi_pipeline.sim.list_tasks())")
+    run: str | None = Field(None, description="trained run directory (checkpoint + its base)")
+    policy: Literal["run", "expert", "zero", "random"] = Field(
+        "run", description="'run' evaluates --run; expert/zero/random are sanity policies"
+    )
+    episodes: int = Field(10, ge=1, description="rollouts per task")
+    seed: int = Field(0, ge=0, description="eval seed; rollout i uses seed EVAL_SEED_BASE + seed + i")
+    max_steps: int | None = Field(None, ge=1, description="cap on env steps per rollout (default: the task's)")
+    action_steps: int = Field(DEFAULT_ACTION_STEPS, ge=1, description="actions executed per predicted chunk")
+    sample_steps: int = Field(4, ge=1, description="Euler steps K of the flow-matching sampler")
+    image_size: tuple[int, int] | None = Field(
+        None, description="(H, W) rendered per camera; default: the training dataset's size, else 240x320"
+    )
+    videos: int = Field(2, ge=0, description="record mp4s of the first N rollouts of each task")
+    workers: int = Field(1, ge=1, description="local worker processes")
+    scheduler: str | None = Field(None, description="Dask scheduler address (tcp://host:port)")
+    device: str = Field("cpu", description="torch device of the policy")
+    progress: bool = Field(True, description="show a tqdm progress bar")
+
+    @model_validator(mode="after")
+    def _check(self) -> EvalConfig:
+        if self.policy == "run" and not self.run:
+            raise ValueError("give --run RUN_DIR, or --policy expert|zero|random for a sanity policy")
+        if self.policy != "run" and self.run:
+            raise ValueError(f"--run and --policy {self.policy} are exclusive")
+        if len(set(self.tasks)) != len(self.tasks):
+            raise ValueError(f"tasks listed twice: {self.tasks}")
+        return self
+
+    @property
+    def policy_name(self) -> str:
+        return Path(self.run).name if self.policy == "run" else self.policy
+
+
+def save_or_check_config(cfg: EvalConfig, extra: dict) -> None:
+    """Write `<out>/eval_config.json`, or check that an existing one describes the same eval.
+
+    `extra` holds resolved facts saved beside the config (run method, training tasks, image size).
+    A resumed eval must agree on every field that changes results; otherwise it is refused.
+    """
+    path = Path(cfg.out) / EVAL_CONFIG_FILE
+    new = {"config": cfg.model_dump(mode="json"), **extra}
+    if path.is_file():
+        old = json.loads(path.read_text())
+        old_cfg = old.get("config", {})
+        diff = sorted(
+            k for k in set(old_cfg) | set(new["config"])
+            if k not in _EXECUTION_FIELDS and old_cfg.get(k) != new["config"].get(k)
+        )
+        if diff:
+            changes = ", ".join(f"{k}: {old_cfg.get(k)!r} -> {new['config'].get(k)!r}" for k in diff)
+            raise UserError(f"{path}: this folder holds a different eval ({changes}); use another --out")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(new, indent=2))
+    tmp.replace(path)
+
+
+def load_eval_config(out_dir: str | Path) -> dict:
+    path = Path(out_dir) / EVAL_CONFIG_FILE
+    if not path.is_file():
+        raise UserError(f"{path}: not an eval folder (no {EVAL_CONFIG_FILE})")
+    return json.loads(path.read_text())

@@ -1,0 +1,92 @@
+"""`eval_info.json` in LeRobot's shape (`lerobot-eval`, reference lerobot_format.md §6.1).
+
+Keys as LeRobot writes them: `per_episode` (+ `aggregated`) for a single task, and `per_task`
+(`task_group`, `task_id`, `metrics`), `per_group` and `overall` for several; both shapes are
+always written. Rewards: the tasks have no dense reward, so `sum_reward` and `max_reward` are the
+sparse terminal reward (1.0 on success, else 0.0). Added fields are marked in the docstrings:
+`task`, `steps`, `in_training_tasks`, Wilson intervals (`pc_success_ci95`, percent).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pyarrow as pa
+
+from pvi_pipeline.evaluation.wilson import wilson_interval
+
+EVAL_INFO_FILE = "eval_info.json"
+
+
+def _summary(rows: list[dict]) -> dict:
+    n = len(rows)
+    k = sum(bool(r["success"]) for r in rows)
+    lo, hi = wilson_interval(k, n)
+    rewards = [1.0 if r["success"] else 0.0 for r in rows]
+    return {
+        "avg_sum_reward": sum(rewards) / n if n else float("nan"),
+        "avg_max_reward": sum(rewards) / n if n else float("nan"),
+        "pc_success": 100.0 * k / n if n else float("nan"),
+        "n_episodes": n,
+        "n_success": k,  # added
+        "pc_success_ci95": [100.0 * lo, 100.0 * hi],  # added: Wilson score interval, percent
+        "video_paths": [r["video"] for r in rows if r["video"]],
+    }
+
+
+def build_eval_info(table: pa.Table, task_groups: dict[str, str], eval_s: float) -> dict:
+    """LeRobot eval_info dict from a rollouts table (see `rollouts.SCHEMA`).
+
+    task_groups: task name -> family (LeRobot's `task_group`); eval_s: wall time of the eval.
+    """
+    rows = table.to_pylist()
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    per_episode = [
+        {
+            "episode_ix": r["episode_ix"],
+            "task": r["task"],  # added
+            "sum_reward": 1.0 if r["success"] else 0.0,
+            "max_reward": 1.0 if r["success"] else 0.0,
+            "success": bool(r["success"]),
+            "seed": r["seed"],
+            "steps": r["steps"],  # added
+        }
+        for r in rows
+    ]
+    per_task = []
+    for task in tasks:
+        task_rows = [r for r in rows if r["task"] == task]
+        metrics = {
+            "sum_rewards": [1.0 if r["success"] else 0.0 for r in task_rows],
+            "max_rewards": [1.0 if r["success"] else 0.0 for r in task_rows],
+            "successes": [bool(r["success"]) for r in task_rows],
+            "video_paths": [r["video"] for r in task_rows if r["video"]],
+            **{k: v for k, v in _summary(task_rows).items() if k != "video_paths"},
+            "in_training_tasks": bool(task_rows[0]["in_training_tasks"]),  # added
+        }
+        per_task.append({"task_group": task_groups.get(task, task), "task_id": task, "metrics": metrics})
+    per_group = {}
+    for group in dict.fromkeys(task_groups.get(t, t) for t in tasks):
+        per_group[group] = _summary([r for r in rows if task_groups.get(r["task"], r["task"]) == group])
+    overall = _summary(rows)
+    overall["eval_s"] = eval_s
+    overall["eval_ep_s"] = eval_s / len(rows) if rows else float("nan")
+    aggregated = {k: overall[k] for k in ("avg_sum_reward", "avg_max_reward", "pc_success", "eval_s", "eval_ep_s")}
+    return {
+        "per_episode": per_episode,
+        "aggregated": aggregated,
+        "per_task": per_task,
+        "per_group": per_group,
+        "overall": overall,
+    }
+
+
+def write_eval_info(out_dir: str | Path, info: dict) -> Path:
+    """Atomic write of `<out>/eval_info.json`."""
+    path = Path(out_dir) / EVAL_INFO_FILE
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(info, indent=2))
+    os.replace(tmp, path)
+    return path

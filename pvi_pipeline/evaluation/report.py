@@ -1,0 +1,269 @@
+"""`report`: several eval dirs -> `report.md` + PNG charts.
+
+    build_report(["evals/none", "evals/pvi"], "report/", baseline="none")
+
+Writes `report.md` with (1) a per-task success table, methods side by side, in the shape of the
+paper's Table 1 (average success and Δ vs the baseline in percentage points), each cell with its
+Wilson 95 % interval so small differences are not over-read; (2) the parameter breakdown of each
+run; (3) links to `success.png` (bars with Wilson error bars) and `loss.png` (each run's
+metrics.jsonl). Each column is labelled by its eval folder's name.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pvi_pipeline.errors import UserError
+from pvi_pipeline.evaluation.config import load_eval_config
+from pvi_pipeline.evaluation.rollouts import read_rollouts
+from pvi_pipeline.evaluation.wilson import wilson_interval
+
+UNSEEN_MARK = "†"
+
+
+@dataclass
+class TaskResult:
+    successes: int
+    n: int
+    in_training_tasks: bool
+
+    @property
+    def pc(self) -> float:
+        return 100.0 * self.successes / self.n if self.n else float("nan")
+
+    @property
+    def ci95(self) -> tuple[float, float]:
+        lo, hi = wilson_interval(self.successes, self.n)
+        return 100.0 * lo, 100.0 * hi
+
+
+@dataclass
+class EvalSummary:
+    """One eval dir: its label (folder name), what it evaluated and per-task results (task order kept)."""
+
+    label: str
+    path: Path
+    method: str
+    run: Path | None
+    tasks: dict[str, TaskResult] = field(default_factory=dict)
+
+    @property
+    def average(self) -> float:
+        """Mean over tasks of the per-task success rate (the paper's "Average success")."""
+        values = [r.pc for r in self.tasks.values()]
+        return sum(values) / len(values) if values else float("nan")
+
+
+def load_eval_dir(path: str | Path) -> EvalSummary:
+    path = Path(path)
+    saved = load_eval_config(path)
+    rows = read_rollouts(path).to_pylist()
+    if not rows:
+        raise UserError(f"{path}/rollouts.parquet: no rollouts")
+    tasks: dict[str, TaskResult] = {}
+    for r in rows:
+        res = tasks.setdefault(r["task"], TaskResult(0, 0, bool(r["in_training_tasks"])))
+        res.successes += int(r["success"])
+        res.n += 1
+    run = saved.get("run") or saved.get("config", {}).get("run")
+    return EvalSummary(label=path.name, path=path, method=saved.get("method", "?"),
+                       run=Path(run) if run else None, tasks=tasks)
+
+
+def _fmt_pc(x: float) -> str:
+    return "–" if math.isnan(x) else f"{x:.1f}"
+
+
+def _fmt_delta(x: float) -> str:
+    return "–" if math.isnan(x) else f"{x:+.2f}"
+
+
+def success_table(evals: list[EvalSummary], baseline: str) -> str:
+    """Markdown: one row per task, one column per eval; average and Δ vs baseline rows (pp)."""
+    base = next(e for e in evals if e.label == baseline)
+    tasks = list(dict.fromkeys(t for e in evals for t in e.tasks))
+    header = "| Task | " + " | ".join(f"{e.label} ({e.method})" for e in evals) + " |"
+    lines = [header, "|" + "---|" * (len(evals) + 1)]
+    for task in tasks:
+        cells = []
+        for e in evals:
+            r = e.tasks.get(task)
+            if r is None:
+                cells.append("–")
+                continue
+            lo, hi = r.ci95
+            mark = f" {UNSEEN_MARK}" if not r.in_training_tasks else ""
+            best = max((x.tasks[task].pc for x in evals if task in x.tasks), default=float("nan"))
+            value = f"**{r.pc:.1f}**" if len(evals) > 1 and r.pc == best else f"{r.pc:.1f}"
+            cells.append(f"{value} [{lo:.0f}–{hi:.0f}] ({r.successes}/{r.n}){mark}")
+        lines.append(f"| `{task}` | " + " | ".join(cells) + " |")
+    lines.append("| **Average success** | " + " | ".join(_fmt_pc(e.average) for e in evals) + " |")
+    deltas = ["–" if e is base else _fmt_delta(e.average - base.average) for e in evals]
+    lines.append(f"| Δ vs. {base.label} (pp) | " + " | ".join(deltas) + " |")
+    return "\n".join(lines)
+
+
+def param_table(evals: list[EvalSummary]) -> str:
+    """Markdown parameter breakdown of each run in the paper's rows (VLM, Main DiT, Others, Aux
+    encoder, Plug-in branch, total; trainable | total), via `models.params.param_breakdown`."""
+    columns = {e.label: run_param_breakdown(e.run) for e in evals if e.run is not None}
+    if not columns:
+        return "_No trained runs among the evals (sanity policies only)._"
+    from pvi_pipeline.models.params import ROWS
+
+    lines = ["| Quantity | " + " | ".join(f"{label} (trainable \\| total)" for label in columns) + " |",
+             "|" + "---|" * (len(columns) + 1)]
+    for row in (*ROWS, "Total model"):
+        cells = []
+        for bd in columns.values():
+            r = bd["total"] if row == "Total model" else bd["rows"][row]
+            cells.append(f"{_fmt_count(r['trainable'])} \\| {_fmt_count(r['total'])}")
+        lines.append(f"| {row} | " + " | ".join(cells) + " |")
+    lines.append("| Trainable ratio | " + " | ".join(f"{100 * bd['trainable_ratio']:.2f}%" for bd in columns.values()) + " |")
+    return "\n".join(lines)
+
+
+def _fmt_count(n: int) -> str:
+    for unit, scale in (("B", 1e9), ("M", 1e6), ("K", 1e3)):
+        if abs(n) >= scale:
+            return f"{n / scale:.3f}{unit}"
+    return str(int(n))
+
+
+def run_param_breakdown(run_dir: Path) -> dict:
+    """Breakdown of a run from its config.json (built on the meta device: no weights read).
+
+    The trainable set is the method's own (`make_method`), so it is right even though a loaded
+    run is frozen for eval; VLM and aux encoder totals come from their recorded specs.
+    """
+    import torch
+
+    from pvi_pipeline.evaluation.run_info import read_run_record
+    from pvi_pipeline.models import ActionHeadConfig, FlowMatchingActionHead
+    from pvi_pipeline.models.params import param_breakdown
+
+    record = read_run_record(run_dir)
+    train = record.get("train", {})
+    cfg = ActionHeadConfig(**record["head"])
+    vlm_params = int(record.get("vlm", {}).get("num_params", 0))
+    aux_params = {n: int(s.get("num_params", 0)) for n, s in record.get("encoders", {}).items()
+                  if n in (record.get("aux") or [])}
+    if train.get("method") == "base":  # the head trained from scratch: every parameter trains
+        with torch.device("meta"):
+            head = FlowMatchingActionHead(cfg)
+        return param_breakdown(head, vlm_params=vlm_params)
+    return param_breakdown(cfg, method=train["method"], aux_dims=record.get("aux_dims") or {},
+                           vlm_params=vlm_params, aux_params=aux_params,
+                           zero_init=train.get("zero_init", True), freeze_projector=train.get("freeze_projector", False))
+
+
+def plot_success(evals: list[EvalSummary], path: Path) -> Path:
+    """Grouped bars: success (%) per task and method, Wilson 95 % intervals as error bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    tasks = list(dict.fromkeys(t for e in evals for t in e.tasks))
+    width = 0.8 / len(evals)
+    x = np.arange(len(tasks))
+    fig, ax = plt.subplots(figsize=(max(4.0, 1.2 * len(tasks) * len(evals) ** 0.5 + 2), 3.6))
+    for i, e in enumerate(evals):
+        pc = np.array([e.tasks[t].pc if t in e.tasks else np.nan for t in tasks])
+        ci = np.array([e.tasks[t].ci95 if t in e.tasks else (np.nan, np.nan) for t in tasks])
+        err = np.abs(np.stack([pc - ci[:, 0], ci[:, 1] - pc]))
+        ax.bar(x + (i - (len(evals) - 1) / 2) * width, pc, width, yerr=err, capsize=3, label=e.label)
+    ax.set_xticks(x, [t + ("" if all(e.tasks.get(t, TaskResult(0, 0, True)).in_training_tasks for e in evals)
+                           else f" {UNSEEN_MARK}") for t in tasks], rotation=20, ha="right")
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success (%)  [Wilson 95% CI]")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_losses(evals: list[EvalSummary], path: Path) -> Path | None:
+    """Training loss vs step for every run with a metrics.jsonl; None when there is none."""
+    from pvi_pipeline.training.metrics import read_metrics
+
+    curves = {}
+    for e in evals:
+        if e.run is not None:
+            rows = [r for r in read_metrics(e.run) if "step" in r and "loss" in r]
+            if rows:
+                curves[e.label] = ([r["step"] for r in rows], [r["loss"] for r in rows])
+    if not curves:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.4))
+    for label, (steps, losses) in curves.items():
+        ax.plot(steps, losses, label=label)
+    ax.set_xlabel("step")
+    ax.set_ylabel("flow-matching loss")
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def build_report(eval_dirs: list[str | Path], out: str | Path, baseline: str | None = None) -> Path:
+    """Write `<out>/report.md`, `success.png` and (if any run has metrics) `loss.png`."""
+    if not eval_dirs:
+        raise UserError("report needs at least one eval folder")
+    evals = [load_eval_dir(d) for d in eval_dirs]
+    labels = [e.label for e in evals]
+    if len(set(labels)) != len(labels):
+        raise UserError(f"eval folders must have distinct names (they label the columns): {labels}")
+    baseline = baseline or labels[0]
+    if baseline not in labels:
+        raise UserError(f"--baseline {baseline!r} is not one of the eval folders: {', '.join(labels)}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    plot_success(evals, out / "success.png")
+    loss_png = plot_losses(evals, out / "loss.png")
+    n = sorted({r.n for e in evals for r in e.tasks.values()})
+    parts = [
+        "# Evaluation report",
+        "",
+        f"Success rates (%) per task over {', '.join(map(str, n))} rollouts each, with Wilson 95 % intervals "
+        f"[lo–hi] and successes/rollouts. Bold: best per task. {UNSEEN_MARK}: a task the run never trained on. "
+        f"Δ: average success minus the baseline's ({baseline}), in percentage points; overlapping intervals "
+        "mean a difference is within noise.",
+        "",
+        success_table(evals, baseline),
+        "",
+        "![success per task](success.png)",
+        "",
+        "## Parameters",
+        "",
+        param_table(evals),
+        "",
+        "## Training loss",
+        "",
+        "![loss curves](loss.png)" if loss_png else "_No metrics.jsonl in the evaluated runs._",
+        "",
+        "## Sources",
+        "",
+        *[f"- {e.label}: `{e.path}` (method {e.method}" + (f", run `{e.run}`)" if e.run else ")") for e in evals],
+        "",
+    ]
+    report = out / "report.md"
+    report.write_text("\n".join(parts))
+    (out / "report.json").write_text(json.dumps(
+        {e.label: {"method": e.method, "average": e.average,
+                   "tasks": {t: {"successes": r.successes, "n": r.n, "pc_success": r.pc, "ci95": r.ci95,
+                                 "in_training_tasks": r.in_training_tasks} for t, r in e.tasks.items()}}
+         for e in evals}, indent=2))
+    return report

@@ -1,0 +1,70 @@
+"""One closed-loop rollout, and the frames of its video."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from pvi_pipeline.schemas.keys import VIEWS
+
+# Outcome bar colours (RGB) drawn around every frame of a recorded rollout.
+_SUCCESS_RGB = (40, 200, 60)
+_FAILURE_RGB = (220, 40, 40)
+_BORDER = 4
+
+
+@dataclass
+class RolloutResult:
+    """success: env.success() when the rollout stopped; steps: env steps taken;
+    frames: uint8 [steps + 1, H, V*W, 3] (views side by side) when recorded, else None."""
+
+    success: bool
+    steps: int
+    time_s: float
+    frames: np.ndarray | None = None
+
+
+def side_by_side(images: dict[str, np.ndarray]) -> np.ndarray:
+    """uint8 [H, V*W, 3]: the views in `keys.VIEWS` order (others after, sorted)."""
+    order = [v for v in VIEWS if v in images] + sorted(v for v in images if v not in VIEWS)
+    return np.concatenate([images[v] for v in order], axis=1)
+
+
+def mark_outcome(frames: np.ndarray, success: bool) -> np.ndarray:
+    """Frames [T, H, W, 3] with a green (success) or red (failure) border, padded to even H, W."""
+    t, h, w, _ = frames.shape
+    out = np.zeros((t, h + (h % 2) + 2 * _BORDER, w + (w % 2) + 2 * _BORDER, 3), dtype=np.uint8)
+    out[:] = np.asarray(_SUCCESS_RGB if success else _FAILURE_RGB, dtype=np.uint8)
+    out[:, _BORDER : _BORDER + h, _BORDER : _BORDER + w] = frames
+    return out
+
+
+def run_rollout(env, policy, task, seed: int, max_steps: int, record: bool = False) -> RolloutResult:
+    """Reset `env` with `seed`, step `policy` until the task succeeds or `max_steps` steps ran.
+
+    Stops at the first step where `env.success()` holds (LeRobot's `terminated`); success is
+    the strict end-state check at that point.
+    """
+    start = time.perf_counter()
+    obs = env.reset(seed)
+    policy.reset(env, task, seed)
+    frames = [side_by_side(obs["images"])] if record else None
+    success = False
+    steps = 0
+    while steps < max_steps:
+        action = np.asarray(policy.act(obs), dtype=np.float32)
+        obs = env.step(action)
+        steps += 1
+        if record:
+            frames.append(side_by_side(obs["images"]))
+        if env.success():
+            success = True
+            break
+    return RolloutResult(
+        success=success,
+        steps=steps,
+        time_s=time.perf_counter() - start,
+        frames=np.stack(frames) if record else None,
+    )

@@ -1,0 +1,190 @@
+"""Policy runtime: a trained run driven online, fed exactly as extract fed the trainer.
+
+    policy = RunPolicy.from_run("runs/pvi", action_steps=8, sample_steps=4)
+    policy.reset(env, task, seed)
+    action = policy.act(obs)        # float32[14], absolute joint targets
+
+Per env step the runtime appends each view's frame to a `FrameHistory` stamped at the env fps
+(the dataset fps: demos record at the env rate). When its action queue is empty it plans: the
+window of the current step comes from `data.windows.window_frame_indices` over the history
+timestamps, the encoders and the VLM run on it as `cache.features.extract_episode_features`
+runs them (same view order, same [B, V, T, H, W, 3] layout, the anchor frame for the VLM), the
+state is normalized with the run's stats, `policy.sample` draws an action chunk with K Euler
+steps, and the first `action_steps` actions (unnormalized) are executed before planning again.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pvi_pipeline.errors import UserError
+from pvi_pipeline.schemas import keys
+from pvi_pipeline.schemas.keys import VIEWS
+
+
+def view_order(views) -> list[str]:
+    """The stacking order of extract (`cache.features.episode_views`): keys.VIEWS, then others."""
+    known = [v for v in VIEWS if v in views]
+    return known + [v for v in views if v not in known]
+
+
+@dataclass
+class FrameHistory:
+    """Frames seen so far, one entry per env step, stamped t / fps (float32, as datasets store them).
+
+    Keeps only the frames a window can still reach: (num_frames - 1) / sample_fps seconds back,
+    plus a margin of two frames for the nearest-frame rounding.
+    """
+
+    fps: float
+    lookback_s: float
+    timestamps: list[float] = field(default_factory=list)
+    frames: dict[int, np.ndarray] = field(default_factory=dict)  # step -> uint8 [V, H, W, 3]
+    views: list[str] | None = None
+
+    def append(self, images: dict[str, np.ndarray]) -> int:
+        """Add the frame of the next step; returns its index t."""
+        if self.views is None:
+            self.views = view_order(list(images))
+        t = len(self.timestamps)
+        self.timestamps.append(float(np.float32(t / self.fps)))
+        self.frames[t] = np.stack([images[v] for v in self.views])  # [V, H, W, 3]
+        keep_from = t - math.ceil(self.lookback_s * self.fps) - 2
+        for old in [i for i in self.frames if i < keep_from]:
+            del self.frames[old]
+        return t
+
+    def clip(self, indices: np.ndarray) -> np.ndarray:
+        """uint8 [V, T, H, W, 3] of the given step indices."""
+        return np.stack([self.frames[int(i)] for i in indices], axis=1)
+
+
+def online_features(
+    history: FrameHistory, t: int, encoders: list, vlm, window_spec, instruction: str
+) -> dict[str, torch.Tensor]:
+    """Features of anchor step `t` from the history: {enc.name: [1, N, d_E]}, and with a VLM
+    `vl_embs` [1, S, D] + `vl_mask` [1, S]. The batch-of-one analogue of extract's loop body."""
+    from pvi_pipeline.data.windows import window_frame_indices
+
+    idx = window_frame_indices(np.asarray(history.timestamps, dtype=np.float32), t, window_spec)  # [T]
+    out: dict[str, torch.Tensor] = {}
+    if encoders:
+        clip = torch.from_numpy(np.ascontiguousarray(history.clip(idx)[None]))  # [1, V, T, H, W, 3]
+        for enc in encoders:
+            out[enc.name] = enc.encode(clip)  # [1, N, d_E]
+    if vlm is not None:
+        current = torch.from_numpy(np.ascontiguousarray(history.frames[t][None]))  # [1, V, H, W, 3]
+        out[keys.B_VL_EMBS], out[keys.B_VL_MASK] = vlm.encode(current, [instruction])
+    return out
+
+
+def _load_encoder_from_spec(spec: dict, device: str):
+    """The frozen encoder a cache was built with, from its recorded spec; identity checked."""
+    from pvi_pipeline.encoders import load_encoder
+
+    enc = load_encoder(
+        spec.get("preset") or spec["checkpoint"],
+        checkpoint=spec.get("checkpoint") or None,
+        device=device,
+        dtype=getattr(torch, spec["out_dtype"]),
+        pool=int(spec.get("pool", 1)),
+        last_tubelet_only=bool(spec.get("last_tubelet_only", False)),
+    )
+    _check_identity(spec, enc.spec.identity, enc.name)
+    return enc
+
+
+def _load_vlm_from_spec(spec: dict, device: str):
+    from pvi_pipeline.encoders import load_vlm
+
+    vlm = load_vlm(
+        spec.get("preset") or spec["checkpoint"],
+        checkpoint=spec.get("checkpoint") or None,
+        device=device,
+        dtype=getattr(torch, spec["out_dtype"]),
+    )
+    _check_identity(spec, vlm.spec.identity, "vlm")
+    return vlm
+
+
+def _check_identity(spec: dict, identity: str, name: str) -> None:
+    if spec.get("identity") and identity != spec["identity"]:
+        raise UserError(
+            f"encoder {name} ({spec.get('preset') or spec.get('checkpoint')}): weights identity {identity} differs "
+            f"from the {spec['identity']} the run's cache was built with; eval needs the same frozen encoder"
+        )
+
+
+class RunPolicy:
+    """A trained run as an `EvalPolicy` (see `policies.py`)."""
+
+    needs_images = True
+
+    def __init__(self, policy, stats: dict, window_spec, encoders: list, vlm, *, action_steps: int,
+                 sample_steps: int, name: str = "run", device: str = "cpu"):
+        horizon = window_spec.action_horizon
+        if not 1 <= action_steps <= horizon:
+            raise UserError(f"--action-steps {action_steps}: must be between 1 and the action horizon {horizon}")
+        self.policy, self.stats, self.window = policy, stats, window_spec
+        self.encoders, self.vlm = encoders, vlm
+        self.action_steps, self.sample_steps = action_steps, sample_steps
+        self.name, self.device = name, torch.device(device)
+        self.plan_s: list[float] = []  # wall time of each planning call (encoders + sampling)
+
+    @classmethod
+    def from_run(cls, run_dir: str | Path, *, action_steps: int, sample_steps: int = 4, device: str = "cpu"):
+        from pvi_pipeline.data.windows import WindowSpec
+        from pvi_pipeline.training.run import load_run
+
+        run = load_run(run_dir, device=device)
+        aux = list(run.config.get("aux") or run.encoders)
+        encoders = [_load_encoder_from_spec(run.encoders[name], device) for name in aux]
+        vlm = _load_vlm_from_spec(run.vlm, device) if run.vlm else None
+        return cls(run.policy, run.stats, WindowSpec.from_dict(run.window), encoders, vlm,
+                   action_steps=action_steps, sample_steps=sample_steps, name=Path(run_dir).name, device=device)
+
+    def reset(self, env, task, seed: int) -> None:
+        self.history = FrameHistory(fps=env.fps, lookback_s=(self.window.num_frames - 1) / self.window.sample_fps)
+        self.queue: list[np.ndarray] = []
+        # The sampler's noise is seeded by the rollout seed: a rollout is the same on any worker.
+        self.generator = torch.Generator(device=self.device).manual_seed(int(seed))
+
+    def act(self, obs: dict) -> np.ndarray:
+        t = self.history.append(obs["images"])
+        if not self.queue:
+            self.queue = list(self.plan(obs, t))
+        return self.queue.pop(0)
+
+    def batch(self, obs: dict, t: int) -> dict:
+        """The policy input for step t, keyed and shaped as the cache loader's batches (B = 1)."""
+        from pvi_pipeline.data.stats import normalize
+
+        feats = online_features(self.history, t, self.encoders, self.vlm, self.window, obs["instruction"])
+        state = normalize(np.asarray(obs["state"], dtype=np.float32)[None], self.stats["state"])  # [1, S]
+        batch = {
+            keys.B_STATE: torch.as_tensor(np.asarray(state, dtype=np.float32), device=self.device),
+            keys.B_EMBODIMENT: torch.zeros(1, dtype=torch.long, device=self.device),
+            keys.B_AUX: {enc.name: feats[enc.name].to(self.device) for enc in self.encoders},
+        }
+        if self.vlm is not None:
+            batch[keys.B_VL_EMBS] = feats[keys.B_VL_EMBS].to(self.device)
+            batch[keys.B_VL_MASK] = feats[keys.B_VL_MASK].to(self.device)
+        return batch
+
+    @torch.no_grad()
+    def plan(self, obs: dict, t: int) -> np.ndarray:
+        """float32 [action_steps, A]: the first actions of a freshly sampled chunk, unnormalized."""
+        import time
+
+        from pvi_pipeline.data.stats import unnormalize
+
+        start = time.perf_counter()
+        chunk = self.policy.sample(self.batch(obs, t), steps=self.sample_steps, generator=self.generator)  # [1, H, A]
+        actions = unnormalize(chunk[0].float().cpu().numpy(), self.stats["action"])
+        self.plan_s.append(time.perf_counter() - start)
+        return np.asarray(actions[: self.action_steps], dtype=np.float32)

@@ -1,0 +1,231 @@
+"""GR00T N1.5 flow-matching action head (`action_head.*`), for a robot with unpadded state/action.
+
+    cfg = ActionHeadConfig.preset("tiny")
+    head = FlowMatchingActionHead(cfg)
+    loss, metrics = head.loss(batch)           # batch: pvi_pipeline.schemas.keys names
+    actions = head.sample(batch, steps=4)      # [B, H, action_dim]
+
+Data flow (reference §1-2): vl_embs [B, S, 2048] -> vlln -> vl_self_attention -> DiT cross-attention
+K/V. state [B, 14] -> pad 64 -> state_encoder -> 1 token; noisy actions [B, 16, 32] + bucket tau ->
+action_encoder (+ position_embedding) -> 16 tokens; DiT input = [state, future tokens, actions]
+[B, 49, 1536]; DiT output [B, 49, 1024] -> action_decoder -> last 16 tokens = velocity [B, 16, 32].
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from pvi_pipeline.models import flow_matching as fm
+from pvi_pipeline.models.config import ActionHeadConfig
+from pvi_pipeline.models.dit import DiT, SelfAttentionTransformer
+from pvi_pipeline.models.embodiment import CategorySpecificMLP, MultiEmbodimentActionEncoder
+from pvi_pipeline.schemas import keys
+
+# velocity(x_t [B, H, A_max], tau [B] long) -> predicted velocity [B, H, A_max]
+VelocityFn = Callable[[Tensor, Tensor], Tensor]
+
+
+@dataclass
+class HeadContext:
+    """Per-batch tensors computed once and shared by every denoising step and every branch.
+
+    vl_tokens [B, S, Dvl] (after vlln + vl_self_attention); vl_mask [B, S] bool or None (None when
+    the config ignores the mask, as N1.5 does); state_tokens [B, 1, D]; embodiment_id [B] long;
+    action [B, H, A_max] and loss_mask [B, H, A_max] (training only).
+    """
+
+    vl_tokens: Tensor
+    vl_mask: Tensor | None
+    state_tokens: Tensor
+    embodiment_id: Tensor
+    action: Tensor | None = None
+    loss_mask: Tensor | None = None
+
+    @property
+    def batch_size(self) -> int:
+        return self.state_tokens.shape[0]
+
+
+class FlowMatchingActionHead(nn.Module):
+    """N1.5 action head; parameter names match the checkpoint's `action_head.*` keys (reference §5.1)."""
+
+    def __init__(self, cfg: ActionHeadConfig):
+        super().__init__()
+        self.cfg = cfg
+        D, n = cfg.input_embedding_dim, cfg.max_num_embodiments
+        self.model = DiT(cfg)
+        self.state_encoder = CategorySpecificMLP(n, cfg.max_state_dim, cfg.hidden_size, D)
+        self.action_encoder = MultiEmbodimentActionEncoder(cfg.max_action_dim, D, n)
+        self.action_decoder = CategorySpecificMLP(n, cfg.hidden_size, cfg.hidden_size, cfg.max_action_dim)
+        self.future_tokens = nn.Embedding(cfg.num_target_vision_tokens, D)
+        nn.init.normal_(self.future_tokens.weight, mean=0.0, std=0.02)
+        if cfg.add_pos_embed:
+            self.position_embedding = nn.Embedding(cfg.max_seq_len, D)
+            nn.init.normal_(self.position_embedding.weight, mean=0.0, std=0.02)
+        if cfg.use_vlln:
+            self.vlln = nn.LayerNorm(cfg.backbone_embedding_dim)
+            self.vl_self_attention = SelfAttentionTransformer(cfg)
+        else:
+            self.vlln = nn.Identity()
+            self.vl_self_attention = nn.Identity()
+
+    # ---- inputs -------------------------------------------------------------------------------
+    def pad_state(self, state: Tensor) -> Tensor:
+        """state [B, S] -> [B, 1, max_state_dim] (zero-padded; longer states truncated, as N1.5)."""
+        _check_width("state", state, self.cfg.state_dim, ndim=2)
+        state = state[:, : self.cfg.max_state_dim]
+        return F.pad(state, (0, self.cfg.max_state_dim - state.shape[-1]))[:, None]
+
+    def pad_action(self, action: Tensor) -> Tensor:
+        """action [B, H, A] -> [B, H, max_action_dim] (zero-padded)."""
+        _check_width("action", action, self.cfg.action_dim, ndim=3)
+        if action.shape[1] != self.cfg.action_horizon:
+            raise ValueError(f"batch['action'] horizon is {action.shape[1]}, expected {self.cfg.action_horizon}")
+        return F.pad(action, (0, self.cfg.max_action_dim - action.shape[-1]))
+
+    def loss_mask(self, action: Tensor, step_mask: Tensor | None) -> Tensor:
+        """[B, H, max_action_dim] bool: real action dims, times the per-step mask ([B, H] or [B, H, A])."""
+        B, H, _ = action.shape
+        dims = torch.zeros(self.cfg.max_action_dim, dtype=torch.bool, device=action.device)
+        dims[: self.cfg.action_dim] = True
+        mask = dims.expand(B, H, -1)
+        if step_mask is None:
+            return mask
+        step_mask = step_mask.to(device=action.device, dtype=torch.bool)
+        if step_mask.ndim == 2:
+            return mask & step_mask[:, :, None]
+        return mask & F.pad(step_mask, (0, self.cfg.max_action_dim - step_mask.shape[-1]))
+
+    def embodiment_ids(self, batch: dict, batch_size: int, device: torch.device) -> Tensor:
+        ids = batch.get(keys.B_EMBODIMENT)
+        if ids is None:
+            return torch.full((batch_size,), self.cfg.default_embodiment_id, dtype=torch.long, device=device)
+        ids = torch.as_tensor(ids, device=device).long().reshape(batch_size)
+        if ids.min() < 0 or ids.max() >= self.cfg.max_num_embodiments:
+            raise ValueError(f"batch['embodiment_id'] must lie in [0, {self.cfg.max_num_embodiments}), got {ids.tolist()}")
+        return ids
+
+    def vl_stack_frozen(self) -> bool:
+        params = list(self.vlln.parameters()) + list(self.vl_self_attention.parameters())
+        return all(not p.requires_grad for p in params)
+
+    def process_vl(self, vl_embs: Tensor, vl_mask: Tensor | None) -> Tensor:
+        """vlln + vl_self_attention: [B, S, Dvl] -> [B, S, Dvl]. No grad when both are frozen."""
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not self.vl_stack_frozen()):
+            hidden = self.vlln(vl_embs)
+            if isinstance(self.vl_self_attention, SelfAttentionTransformer):
+                return self.vl_self_attention(hidden, vl_mask)
+            return self.vl_self_attention(hidden)
+
+    def encode_context(self, batch: dict, *, training: bool) -> HeadContext:
+        """Everything that does not depend on the denoising step, computed once per batch."""
+        state = batch[keys.B_STATE]
+        B, device = state.shape[0], state.device
+        dtype = self.future_tokens.weight.dtype
+        vl_embs = batch[keys.B_VL_EMBS].to(dtype)
+        _check_width("vl_embs", vl_embs, self.cfg.backbone_embedding_dim, ndim=3)
+        vl_mask = batch.get(keys.B_VL_MASK) if self.cfg.use_vl_mask else None
+        if vl_mask is not None:
+            vl_mask = vl_mask.to(device=device, dtype=torch.bool)
+        emb_id = self.embodiment_ids(batch, B, device)
+        ctx = HeadContext(
+            vl_tokens=self.process_vl(vl_embs, vl_mask),
+            vl_mask=vl_mask,
+            state_tokens=self.state_encoder(self.pad_state(state.to(dtype)), emb_id),  # (B, 1, D)
+            embodiment_id=emb_id,
+        )
+        if training:
+            action = self.pad_action(batch[keys.B_ACTION].to(dtype))
+            ctx.action = action
+            ctx.loss_mask = self.loss_mask(action, batch.get(keys.B_ACTION_MASK))
+        return ctx
+
+    # ---- one denoising evaluation ---------------------------------------------------------------
+    def sequence(self, ctx: HeadContext, x_t: Tensor, tau: Tensor) -> Tensor:
+        """DiT input [B, 1 + F + H, D] = [state token, future tokens, action tokens (+ position)]."""
+        action_tokens = self.action_encoder(x_t, tau, ctx.embodiment_id)  # (B, H, D)
+        if self.cfg.add_pos_embed:
+            action_tokens = action_tokens + self.position_embedding.weight[: action_tokens.shape[1]][None]
+        future = self.future_tokens.weight[None].expand(ctx.batch_size, -1, -1)  # (B, F, D)
+        return torch.cat([ctx.state_tokens, future, action_tokens], dim=1)
+
+    def decode(self, ctx: HeadContext, dit_out: Tensor) -> Tensor:
+        """DiT output [B, M, hidden] -> velocity of the last H tokens [B, H, max_action_dim]."""
+        return self.action_decoder(dit_out, ctx.embodiment_id)[:, -self.cfg.action_horizon :]
+
+    def velocity(self, ctx: HeadContext, x_t: Tensor, tau: Tensor, **dit_kwargs) -> Tensor:
+        """Base velocity field; `dit_kwargs` are the DiT's optional injection arguments."""
+        hidden = self.sequence(ctx, x_t, tau)
+        out = self.model(hidden, ctx.vl_tokens, tau, context_mask=ctx.vl_mask, **dit_kwargs)
+        return self.decode(ctx, out)
+
+    # ---- flow matching --------------------------------------------------------------------------
+    def flow_loss(
+        self,
+        ctx: HeadContext,
+        velocity: VelocityFn,
+        *,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
+        t: Tensor | None = None,
+    ) -> tuple[Tensor, dict[str, float]]:
+        """Masked flow-matching MSE; `noise` [B, H, A_max] and `t` [B] may be given (tests)."""
+        action, cfg = ctx.action, self.cfg
+        if action is None or ctx.loss_mask is None:
+            raise ValueError("flow_loss needs a training context (encode_context(batch, training=True))")
+        if noise is None:
+            noise = torch.randn(action.shape, generator=generator, device=action.device, dtype=action.dtype)
+        if t is None:
+            t = fm.sample_time(
+                action.shape[0],
+                alpha=cfg.noise_beta_alpha,
+                beta=cfg.noise_beta_beta,
+                noise_s=cfg.noise_s,
+                device=action.device,
+                generator=generator,
+            )
+        x_t, target = fm.interpolate(action, noise.to(action.dtype), t)
+        tau = fm.time_bucket(t, cfg.num_timestep_buckets)
+        pred = velocity(x_t, tau)
+        loss = fm.masked_mse(pred, target, ctx.loss_mask)
+        return loss, {"loss": float(loss.detach()), "t_mean": float(t.mean())}
+
+    @torch.no_grad()
+    def flow_sample(
+        self,
+        ctx: HeadContext,
+        velocity: VelocityFn,
+        *,
+        steps: int | None = None,
+        generator: torch.Generator | None = None,
+        noise: Tensor | None = None,
+    ) -> Tensor:
+        """K-step Euler from x ~ N(0, I) [B, H, A_max]: t_k = k / K, x <- x + v / K. -> [B, H, action_dim]."""
+        cfg = self.cfg
+        steps = steps or cfg.num_inference_timesteps
+        shape = (ctx.batch_size, cfg.action_horizon, cfg.max_action_dim)
+        device, dtype = ctx.state_tokens.device, ctx.state_tokens.dtype
+        x = noise.to(device, dtype) if noise is not None else torch.randn(shape, generator=generator, device=device, dtype=dtype)
+        for k in range(steps):
+            tau = torch.full((ctx.batch_size,), int(k / steps * cfg.num_timestep_buckets), dtype=torch.long, device=device)
+            x = x + velocity(x, tau).to(dtype) / steps
+        return x[..., : cfg.action_dim]
+
+    def loss(self, batch: dict, **kwargs) -> tuple[Tensor, dict[str, float]]:
+        ctx = self.encode_context(batch, training=True)
+        return self.flow_loss(ctx, lambda x, tau: self.velocity(ctx, x, tau), **kwargs)
+
+    def sample(self, batch: dict, steps: int | None = None, **kwargs) -> Tensor:
+        with torch.no_grad():
+            ctx = self.encode_context(batch, training=False)
+        return self.flow_sample(ctx, lambda x, tau: self.velocity(ctx, x, tau), steps=steps, **kwargs)
+
+
+def _check_width(name: str, x: Tensor, expected: int, ndim: int) -> None:
+    if x.ndim != ndim or x.shape[-1] != expected:
+        raise ValueError(f"batch[{name!r}] has shape {tuple(x.shape)}; expected {ndim} dims with last dim {expected}")

@@ -1,0 +1,120 @@
+"""The feature cache's layout as data: what the store holds, and the fingerprint that names it.
+
+A `CacheLayout` is written into the root attributes of `cache.zarr/` by the coordinator, once,
+before any worker starts; workers and readers only read it. The fingerprint hashes everything
+that decides the bytes of a sample (datasets, encoder and VLM specs, window spec, anchor stride,
+shrink options, stored dtypes and codec), so a re-run with other settings is refused instead of
+mixing two kinds of sample in one store. See `docs/cache_format.md`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+# Bump when the on-disk layout changes in a way old readers cannot read.
+SCHEMA_VERSION = 1
+
+
+
+
+
+# Names of the small per-sample arrays every store has (besides encoder and VLM features).
+SMALL_FEATURES = (
+    "state",
+    "action",
+    "action_mask",
+    "vl_mask",
+    "episode_index",
+    "frame_index",
+    "task_index",
+)
+VLM_FEATURE = "vl_embs"
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class FeatureSpec(_Strict):
+    """One per-sample array: stored as `<name>/ep_<unit>` with shape `[num_samples, *shape]`."""
+
+    name: str
+    shape: list[int] = Field(description="per-sample shape (without the sample axis)")
+    dtype: str = Field(description="numpy dtype stored in zarr, e.g. 'uint16' for bf16 bits")
+    logical_dtype: str = Field(description="dtype the reader hands out, e.g. 'bfloat16'")
+    large: bool = Field(description="True: one chunk file per sample; False: one shard per episode")
+    source: Literal["encoder", "vlm", "data"] = "data"
+
+    @property
+    def bytes_per_sample(self) -> int:
+        n = 1
+        for d in self.shape:
+            n *= d
+        return n * _ITEMSIZE[self.logical_dtype]
+
+
+_ITEMSIZE = {
+    "bfloat16": 2,
+    "float16": 2,
+    "float32": 4,
+    "float64": 8,
+    "bool": 1,
+    "int64": 8,
+    "int32": 4,
+    "uint16": 2,
+    "uint8": 1,
+}
+
+
+class DatasetRef(_Strict):
+    """A source dataset as it was when the store was created."""
+
+    root: str
+    identity: str = Field(description="the data layer's content hash of the dataset")
+    fps: float
+    num_episodes: int
+    tasks: dict[int, str] = Field(default_factory=dict)
+
+
+class UnitSpec(_Strict):
+    """A work unit: one episode of one dataset. `id` is unique across the store's datasets."""
+
+    id: str
+    dataset_index: int
+    episode_index: int
+    num_frames: int
+    num_samples: int
+
+
+class ShrinkOptions(_Strict):
+    """Ways to make the cache smaller (their byte cost is printed by `extract --dry-run`)."""
+
+    anchor_stride: int = Field(1, ge=1, description="one sample every K frames")
+    spatial_pool: int = Field(1, ge=1, description="average-pool P×P spatial tokens of each image/tubelet")
+    last_tubelet_only: bool = Field(False, description="V-JEPA2: keep only the newest tubelet's tokens")
+
+
+class CacheLayout(_Strict):
+    """Everything that defines the store's contents; its hash is the fingerprint."""
+
+    schema_version: int = SCHEMA_VERSION
+    datasets: list[DatasetRef]
+    encoders: dict[str, dict[str, Any]] = Field(description="feature name -> encoder spec dict")
+    vlm: dict[str, Any]
+    window: dict[str, Any] = Field(description="WindowSpec as a dict")
+    shrink: ShrinkOptions = ShrinkOptions()
+    compress: bool = False
+    features: dict[str, FeatureSpec]
+
+    def fingerprint(self) -> str:
+        """sha256 (first 16 hex digits) of the canonical JSON of the layout."""
+        blob = json.dumps(self.model_dump(mode="json"), sort_keys=True, default=str).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    @property
+    def bytes_per_sample(self) -> int:
+        return sum(f.bytes_per_sample for f in self.features.values())

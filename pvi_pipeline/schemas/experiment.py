@@ -1,0 +1,111 @@
+"""Declarative experiment configs: which demos, caches, trainings and evals a study needs.
+
+An experiment is a list of runs over a shared demo set; every artifact (dataset, cache, base run)
+is keyed by the hash of the settings that produce it, so experiments that share settings share
+the artifact and nothing is extracted or trained twice.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    def key(self) -> str:
+        """Short content hash: the folder name of the artifact these settings produce."""
+        blob = json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:10]
+
+
+class DemosConfig(_Strict):
+    tasks: list[str]
+    episodes: int = Field(20, ge=1, description="successful expert episodes per task")
+    seed: int = 0
+    image_size: str = "96x128"
+
+
+class ExtractConfig(_Strict):
+    encoders: list[str] = ["vjepa2-tiny"]
+    vlm: str = "vlm-tiny"
+    frames: int = 8
+    anchor_stride: int = 1
+
+
+class TrainConfig(_Strict):
+    steps: int = 1000
+    batch_size: int = 32
+    lr: float = 1e-4
+    preset: str = "tiny"
+    seed: int = 0
+
+
+class RunConfig(_Strict):
+    """One fine-tune of the base policy with an injection method."""
+
+    name: str
+    method: str
+    aux: list[str] = []
+    zero_init: bool = True
+    freeze_projector: bool = False
+    # Overrides of the experiment's extract settings for this run alone (e.g. frames for the
+    # `frames` study); a run with overrides gets its own cache (and its own base run).
+    extract: dict = {}
+
+
+class EvalConfig(_Strict):
+    tasks: list[str] | None = None  # default: the demo tasks
+    episodes: int = Field(10, ge=1)
+    seed: int = 100_000
+    workers: int = 1
+    action_steps: int | None = None
+    videos: int = 2
+
+
+class ExperimentConfig(_Strict):
+    name: str
+    description: str = ""
+    demos: DemosConfig
+    extract: ExtractConfig = ExtractConfig()
+    base: TrainConfig = TrainConfig(steps=2000)
+    finetune: TrainConfig = TrainConfig()
+    runs: list[RunConfig]
+    eval: EvalConfig = EvalConfig()
+    baseline: str = "none"  # run name the report computes deltas against
+
+    @model_validator(mode="after")
+    def _unique_run_names(self) -> ExperimentConfig:
+        names = [r.name for r in self.runs]
+        dup = {n for n in names if names.count(n) > 1}
+        if dup:
+            raise ValueError(f"run names must be unique, repeated: {sorted(dup)}")
+        return self
+
+    def extract_for(self, run: RunConfig) -> ExtractConfig:
+        return self.extract.model_copy(update=run.extract) if run.extract else self.extract
+
+    @classmethod
+    def load(cls, path: Path) -> ExperimentConfig:
+        return cls.model_validate_json(Path(path).read_text())
+
+    def scaled(self, scale: float) -> ExperimentConfig:
+        """The same study with demos, training steps and rollouts multiplied by `scale`."""
+        if scale == 1.0:
+            return self
+
+        def s(n: int) -> int:
+            return max(1, round(n * scale))
+
+        return self.model_copy(
+            update={
+                "demos": self.demos.model_copy(update={"episodes": s(self.demos.episodes)}),
+                "base": self.base.model_copy(update={"steps": s(self.base.steps)}),
+                "finetune": self.finetune.model_copy(update={"steps": s(self.finetune.steps)}),
+                "eval": self.eval.model_copy(update={"episodes": s(self.eval.episodes)}),
+            }
+        )

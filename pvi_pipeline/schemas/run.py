@@ -1,0 +1,112 @@
+"""Training-run records: the resolved `train` config and what a run directory's `config.json` holds.
+
+Defaults follow the paper and GR00T N1.5's fine-tune recipe, each with its source:
+- lr 1e-4, batch 32: PVI paper, "Implementation details" ("we follow the GR00T recommended
+  fine-tuning schedules, using learning rate 1e-4 and batch size 32"); 20k steps for standard tasks.
+- AdamW betas (0.95, 0.999), cosine schedule, bf16: GR00T N1.5 `scripts/gr00t_finetune.py` ->
+  HF `TrainingArguments` (../shared/reference/lerobot_format.md §6.2).
+- weight_decay 1e-5, warmup_ratio 0.05, save every 1000 steps, seed 42: the same script's defaults
+  (lerobot_format.md §6.2 table).
+- eps 1e-8 and max_grad_norm 1.0: HF `TrainingArguments` defaults, which the GR00T script does not
+  override.
+- dropout 0.2 in the DiT and VL self-attention: N1.5 `diffusion_model_cfg` / `vl_self_attention_cfg`
+  (../shared/reference/groot_n15_action_head.md §0.3); `None` here keeps the preset's value.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+RUN_SCHEMA_VERSION = 1
+
+Method = Literal["base", "none", "pvi", "concat", "controlnet", "referencenet", "controlvla"]
+# Methods that consume auxiliary encoder tokens (the rest must not be given --aux).
+AUX_METHODS = ("pvi", "concat", "controlnet", "referencenet", "controlvla")
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class TrainConfig(_Strict):
+    """Everything `pvi-pipeline train` needs; written to `runs/NAME/config.json` under `train`."""
+
+    caches: list[str] = Field(min_length=1, description="Feature-cache stores to train from (extract --out).")
+    method: Method = Field(description="base (head from scratch), none (baseline fine-tune) or an injection method.")
+    out: str = Field(description="Run directory to create (or resume).")
+    preset: Literal["tiny", "groot-n1.5"] = Field("tiny", description="Action-head size preset.")
+    init: str | None = Field(
+        None, description="Base to fine-tune: a base run dir, one of its checkpoints, or an N1.5 action-head .safetensors."
+    )
+    aux: list[str] = Field(
+        default_factory=list, description="Cached encoder(s) fed to the injection method; empty = all in the cache."
+    )
+    steps: int = Field(20_000, ge=1, description="Optimizer steps (paper: 20k for standard tasks).")
+    batch_size: int = Field(32, ge=1, description="Global batch size, split evenly over data-parallel ranks.")
+    lr: float = Field(1e-4, gt=0, description="Peak learning rate (after linear warmup, then cosine to 0).")
+    weight_decay: float = Field(1e-5, ge=0, description="AdamW weight decay (GR00T fine-tune default).")
+    warmup_ratio: float = Field(0.05, ge=0, lt=1, description="Share of steps with linear LR warmup.")
+    betas: tuple[float, float] = Field((0.95, 0.999), description="AdamW betas (GR00T fine-tune).")
+    eps: float = Field(1e-8, gt=0, description="AdamW epsilon (HF TrainingArguments default).")
+    max_grad_norm: float = Field(1.0, gt=0, description="Gradient clipping norm (HF TrainingArguments default).")
+    checkpoint_every: int = Field(1000, ge=1, description="Save a checkpoint every N steps (and at the end).")
+    log_every: int = Field(10, ge=1, description="Write a metrics.jsonl line every N steps.")
+    seed: int = Field(42, description="Seed for init, data order, noise and dropout.")
+    task_weights: list[float] | None = Field(
+        None, description="Sampling weight per cache (mixture); default: proportional to size."
+    )
+    zero_init: bool = Field(True, description="Zero-init the projector and injectors (ablation: False).")
+    freeze_projector: bool = Field(False, description="Freeze the aux projector (ablation: True).")
+    dropout: float | None = Field(None, ge=0, lt=1, description="Override the preset's dropout (N1.5: 0.2).")
+    mixed_precision: Literal["auto", "bf16", "no"] = Field(
+        "auto", description="auto: bf16 autocast on CUDA, full fp32 on CPU."
+    )
+
+    @model_validator(mode="after")
+    def _check(self) -> TrainConfig:
+        if self.method == "base" and self.init is not None:
+            raise ValueError("method 'base' trains the head from scratch: drop --init")
+        if self.method != "base" and self.init is None:
+            raise ValueError(f"method '{self.method}' fine-tunes a base: pass --init RUN_OR_CHECKPOINT")
+        if self.method not in AUX_METHODS and self.aux:
+            raise ValueError(f"method '{self.method}' takes no auxiliary features: drop --aux {' '.join(self.aux)}")
+        if self.task_weights is not None and len(self.task_weights) != len(self.caches):
+            raise ValueError(
+                f"--task-weights has {len(self.task_weights)} values for {len(self.caches)} caches: give one per --cache"
+            )
+        return self
+
+
+class CacheRef(_Strict):
+    path: str
+    fingerprint: str
+
+
+class BaseRef(_Strict):
+    """What a fine-tune applies its trainable weights to."""
+
+    kind: Literal["scratch", "run", "groot"]
+    path: str | None = None  # base run dir (kind run) or N1.5 safetensors (kind groot)
+    checkpoint_step: int | None = None  # which checkpoint of the base run
+    identity: str | None = None  # content hash of the base head weights
+    fingerprints: list[str] = []  # the base run's cache fingerprints
+    vlm_identity: str | None = None  # the VLM whose embeddings the base head was trained on
+
+
+class RunRecord(_Strict):
+    """`runs/NAME/config.json`: the resolved config plus everything `load_run` needs."""
+
+    schema_version: int = RUN_SCHEMA_VERSION
+    train: TrainConfig
+    head: dict  # ActionHeadConfig fields, resolved (architecture is taken from here on load)
+    aux: list[str]  # resolved aux encoder names
+    aux_dims: dict[str, int]
+    caches: list[CacheRef]
+    base: BaseRef
+    vlm: dict  # VLM spec of the cache
+    encoders: dict[str, dict]  # encoder specs used for aux, from the cache
+    window: dict  # window spec of the cache
+    stats: dict  # {"state": {...}, "action": {...}} normalization stats of the (first) cache
+    world_size: int = 1

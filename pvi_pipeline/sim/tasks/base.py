@@ -1,0 +1,173 @@
+"""What a task is: a spec, scene edits, seeded initial conditions, a strict success check and a
+scripted expert plan. One subclass per file in this folder, registered in `tasks/__init__.py`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from pvi_pipeline.sim.scene import ARMS, TABLE_GEOM, finger_geoms
+
+# Gripper action convention (gym-aloha): normalized finger position, 0 = closed, 1 = open.
+OPEN, CLOSED = 1.0, 0.0
+# World-frame TCP orientations (wxyz). Identity = the home orientation of both TCP sites.
+IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+
+
+def rot_y(quat, degrees: float) -> np.ndarray:
+    """quat * R_y(degrees): pitch the TCP about its own y axis (positive tips the left gripper down)."""
+    axis_angle = np.zeros(4)
+    mujoco.mju_axisAngle2Quat(axis_angle, np.array([0.0, 1.0, 0.0]), np.deg2rad(degrees))
+    out = np.zeros(4)
+    mujoco.mju_mulQuat(out, np.asarray(quat, dtype=np.float64), axis_angle)
+    return out
+
+
+# ACT's pick orientations: each gripper pitched 60 deg down toward the table centre.
+PICK_QUAT = {"left": rot_y(IDENTITY, 60.0), "right": rot_y(IDENTITY, -60.0)}
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Registry entry. max_steps: episode length at 50 Hz."""
+
+    name: str
+    family: str
+    instruction: str
+    max_steps: int
+
+
+@dataclass
+class Waypoint:
+    """A TCP target for one arm at control step t. xyz: world metres; quat: wxyz; gripper: 0..1."""
+
+    t: int
+    xyz: np.ndarray
+    quat: np.ndarray
+    gripper: float
+
+
+@dataclass
+class Plan:
+    """Waypoints per arm. The first waypoint of each arm is the home pose at t=0 (added by the expert)."""
+
+    left: list[Waypoint] = field(default_factory=list)
+    right: list[Waypoint] = field(default_factory=list)
+
+    def arm(self, arm: str) -> list[Waypoint]:
+        return self.left if arm == "left" else self.right
+
+
+def wp(t: int, xyz, quat, gripper: float) -> Waypoint:
+    return Waypoint(
+        int(t), np.asarray(xyz, dtype=np.float64), np.asarray(quat, dtype=np.float64), float(gripper)
+    )
+
+
+class Task:
+    """Base class. Subclasses set `spec` and implement the hooks below.
+
+    Per-episode state (latches) lives on the instance; `reset_episode` clears it. The env calls
+    `after_step` after every control step so a task can remember events no frame shows.
+    """
+
+    spec: TaskSpec
+    # Expert option: push the big joints' targets past their friction deadband (tasks whose
+    # last moves are small, e.g. placing one cube on another).
+    friction_compensation: bool = False
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if not isinstance(getattr(cls, "spec", None), TaskSpec):
+            raise TypeError(f"task class {cls.__name__} must define `spec = TaskSpec(...)`")
+
+    # --- scene -----------------------------------------------------------------------------
+    def edit_scene(self, spec: mujoco.MjSpec) -> None:
+        """Add the task's bodies (primitive geoms, explicit inertia) to the base scene."""
+        raise NotImplementedError
+
+    def bind(self, model: mujoco.MjModel) -> None:
+        """Look up ids once after compiling."""
+        self.model = model
+        self._geom_ids: dict[str, int] = {}
+
+    def geom_id(self, name: str) -> int:
+        if name not in self._geom_ids:
+            gid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, name)
+            if gid < 0:
+                raise KeyError(f"task {self.spec.name}: no geom named {name!r} in the scene")
+            self._geom_ids[name] = gid
+        return self._geom_ids[name]
+
+    # --- episode ---------------------------------------------------------------------------
+    def sample_init(self, rng: np.random.RandomState) -> dict[str, np.ndarray]:
+        """Seeded initial conditions, e.g. {"box": [x, y, z, qw, qx, qy, qz]} for free bodies."""
+        raise NotImplementedError
+
+    def apply_init(self, data: mujoco.MjData, init: dict[str, np.ndarray]) -> None:
+        """Write the initial conditions into data (default: free-joint poses named `<body>_joint`)."""
+        for body, pose in init.items():
+            data.joint(f"{body}_joint").qpos[:] = pose
+
+    def reset_episode(self) -> None:
+        """Clear per-episode latches."""
+
+    def after_step(self, data: mujoco.MjData) -> None:
+        """Called after every control step."""
+
+    def success(self, data: mujoco.MjData) -> bool:
+        raise NotImplementedError
+
+    def plan(self, data: mujoco.MjData) -> Plan:
+        """The scripted expert's waypoints, from the privileged state right after reset."""
+        raise NotImplementedError
+
+    # --- helpers for success checks -------------------------------------------------------
+    def contacts(self, data: mujoco.MjData) -> set[tuple[int, int]]:
+        """Pairs of touching geom ids, both orders."""
+        pairs = set()
+        for i in range(data.ncon):
+            g1, g2 = int(data.contact[i].geom1), int(data.contact[i].geom2)
+            pairs.add((g1, g2))
+            pairs.add((g2, g1))
+        return pairs
+
+    def touching(self, data, names_a, names_b, pairs=None) -> bool:
+        """True if any geom in names_a touches any geom in names_b."""
+        pairs = self.contacts(data) if pairs is None else pairs
+        ids_a = [self.geom_id(n) for n in names_a]
+        ids_b = [self.geom_id(n) for n in names_b]
+        return any((a, b) in pairs for a in ids_a for b in ids_b)
+
+    def robot_geoms(self) -> list[str]:
+        """Every geom of both arms (for "released" checks)."""
+        names = []
+        for gid in range(self.model.ngeom):
+            name = mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_GEOM, gid) or ""
+            if name.startswith("vx300s_"):
+                names.append(name)
+        return names
+
+
+def fingers(arm: str) -> tuple[str, str]:
+    return finger_geoms(arm)
+
+
+__all__ = [
+    "ARMS",
+    "CLOSED",
+    "IDENTITY",
+    "OPEN",
+    "PICK_QUAT",
+    "Plan",
+    "TABLE_GEOM",
+    "Task",
+    "TaskSpec",
+    "Waypoint",
+    "fingers",
+    "rot_y",
+    "wp",
+]

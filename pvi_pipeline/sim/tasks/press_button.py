@@ -1,0 +1,65 @@
+"""press_button: press the button that stays down, with the arm on its side of the table.
+
+The button's side is random, so which arm must move is visible only in the images. Success (end
+state): the cap is pushed in by at least 8 mm and no part of either robot touches it any more.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from pvi_pipeline.sim.tasks import buttons
+from pvi_pipeline.sim.tasks.base import CLOSED, PICK_QUAT, Plan, Task, TaskSpec, wp
+from pvi_pipeline.sim.tasks.buttons import PRESS_TCP_ABOVE_TOP
+
+# 4 mm deeper than the nominal press so the cap ends past the 8 mm 'pressed' depth.
+PRESS_TCP_Z = PRESS_TCP_ABOVE_TOP - 0.004
+
+
+class PressButton(Task):
+    spec = TaskSpec(
+        name="press_button",
+        family="press/switch",
+        instruction="press the yellow button down",
+        max_steps=150,
+    )
+
+    def edit_scene(self, spec: mujoco.MjSpec) -> None:
+        buttons.add_button(spec, "button", rgba=(0.95, 0.8, 0, 1), spring_return=False)
+
+    def bind(self, model) -> None:
+        super().bind(model)
+        self._robot = self.robot_geoms()
+
+    def sample_init(self, rng):
+        side = rng.choice([-1.0, 1.0])
+        x = side * rng.uniform(0.08, 0.2)
+        return {"button": np.array([x, rng.uniform(0.42, 0.58)])}
+
+    def apply_init(self, data, init) -> None:
+        buttons.place_button(self.model, "button", init["button"])
+
+    def success(self, data) -> bool:
+        return buttons.depth(data, "button") >= buttons.PRESSED_DEPTH and not self.touching(
+            data, self._robot, ["button_cap"]
+        )
+
+    def plan(self, data) -> Plan:
+        cap = data.body("button_cap").xpos
+        top = np.array([cap[0], cap[1], buttons.cap_top_z()])
+        arm = "left" if cap[0] < 0 else "right"
+        quat = PICK_QUAT[arm]
+        plan = Plan()
+        plan.arm(arm).extend(
+            [
+                wp(45, top + [0, 0, 0.08], quat, CLOSED),
+                wp(70, top + [0, 0, PRESS_TCP_Z], quat, CLOSED),
+                wp(85, top + [0, 0, PRESS_TCP_Z], quat, CLOSED),
+                wp(110, top + [0, 0, 0.10], quat, CLOSED),
+            ]
+        )
+        return plan
+
+
+TASK = PressButton

@@ -1,0 +1,65 @@
+"""transfer_cube: the right arm picks the red cube and hands it to the left arm (gym-aloha's task,
+with ACT's waypoints compressed from 400 to 300 steps)."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from pvi_pipeline.sim.scene import add_box_body
+from pvi_pipeline.sim.tasks.base import CLOSED, OPEN, PICK_QUAT, TABLE_GEOM, Plan, Task, TaskSpec, fingers, wp
+
+CUBE_HALF = 0.02
+LIFT_Z = 0.10  # cube centre height that counts as "in the air"
+MEET = np.array([0.0, 0.5, 0.25])  # handover point
+MEET_LEFT_QUAT = np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0])  # left TCP rolled 90 deg
+
+
+class TransferCube(Task):
+    spec = TaskSpec(
+        name="transfer_cube",
+        family="coordination",
+        instruction="pick up the red cube with the right arm and hand it over to the left arm",
+        max_steps=300,
+    )
+
+    def edit_scene(self, spec: mujoco.MjSpec) -> None:
+        add_box_body(spec, "box", (CUBE_HALF,) * 3, (1, 0, 0, 1), mass=0.05)
+
+    def sample_init(self, rng):
+        # gym-aloha's sample_box_pose ranges, resting on the table instead of dropped from 5 cm.
+        xy = rng.uniform([0.0, 0.4], [0.2, 0.6])
+        return {"box": np.array([xy[0], xy[1], CUBE_HALF, 1, 0, 0, 0])}
+
+    def success(self, data) -> bool:
+        pairs = self.contacts(data)
+        return (
+            data.body("box").xpos[2] > LIFT_Z
+            and self.touching(data, ["box"], fingers("left"), pairs)
+            and not self.touching(data, ["box"], fingers("right"), pairs)
+            and not self.touching(data, ["box"], [TABLE_GEOM], pairs)
+        )
+
+    def plan(self, data) -> Plan:
+        box = data.body("box").xpos.copy()
+        pick = PICK_QUAT["right"]
+        return Plan(
+            left=[
+                wp(75, MEET + [-0.1, 0, -0.02], MEET_LEFT_QUAT, OPEN),
+                wp(195, MEET + [0.02, 0, -0.02], MEET_LEFT_QUAT, OPEN),
+                wp(232, MEET + [0.02, 0, -0.02], MEET_LEFT_QUAT, CLOSED),
+                wp(270, MEET + [-0.1, 0, -0.02], MEET_LEFT_QUAT, CLOSED),
+            ],
+            right=[
+                wp(67, box + [0, 0, 0.08], pick, OPEN),
+                wp(97, box + [0, 0, 0.015], pick, OPEN),
+                wp(127, box + [0, 0, 0.015], pick, CLOSED),
+                wp(150, MEET + [0.05, 0, 0], pick, CLOSED),
+                wp(165, MEET, pick, CLOSED),
+                wp(232, MEET, pick, OPEN),
+                wp(270, MEET + [0.1, 0, 0], pick, OPEN),
+            ],
+        )
+
+
+TASK = TransferCube

@@ -1,0 +1,241 @@
+"""`pvi-pipeline demos`: scripted expert demonstrations in MuJoCo, written as one LeRobot v3.0 dataset.
+
+    pvi-pipeline demos --task transfer_cube --episodes 50 --out data/demos --seed 0
+    pvi-pipeline demos --task all --episodes 20 --out data/suite --image-size 240x320 --preview
+
+Per task, candidate seeds `seed * 100000 + k` (k = 0, 1, ...) are screened with rendering off;
+the expert's actions of each successful one are replayed with rendering on (the sim replays
+bit-exactly) and recorded. Failed seeds are skipped. Several tasks go into **one multi-task
+dataset** (LeRobot stores `task_index` per frame and the instruction text in `meta/tasks.parquet`),
+task after task, in the order given.
+
+Written under OUT: the dataset itself (`meta/`, `data/`, `videos/`), `meta/pvi_seeds.json`
+(episode -> sim task, seed, so eval can avoid training seeds), `demos_config.json` (the resolved
+config), and with `--preview` `preview/` (PNG of every camera's first and middle frame and a
+side-by-side mp4 per task). Re-running the same command continues where it stopped: committed
+episodes are kept, the next seed after the last committed one is tried, nothing is duplicated.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+from pydantic import BaseModel, ConfigDict, Field
+
+from pvi_pipeline.errors import UserError
+
+SEED_STRIDE = 100_000  # candidate seeds of run `seed` are seed * SEED_STRIDE + k
+CONFIG_FILE = "demos_config.json"
+
+
+class DemosConfig(BaseModel):
+    """Resolved `demos` configuration (saved as OUT/demos_config.json)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    tasks: list[str] = Field(description="sim task names, in dataset order")
+    episodes: int = Field(ge=1, description="successful episodes per task")
+    out: str = Field(description="dataset folder")
+    seed: int = Field(ge=0, description="base seed; candidate seeds are seed*100000 + k")
+    image_size: tuple[int, int] = Field((240, 320), description="camera image (H, W)")
+    preview: bool = False
+    max_attempts: int = Field(
+        0, ge=0, description="candidate seeds per task before giving up (0: 4 x episodes + 20)"
+    )
+
+    def attempts(self) -> int:
+        return self.max_attempts or 4 * self.episodes + 20
+
+
+def parse_image_size(text: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError as err:
+        raise UserError(f"--image-size must look like HxW (e.g. 240x320), got {text!r}") from err
+    if h <= 0 or w <= 0 or h % 2 or w % 2:
+        raise UserError(f"--image-size {text}: height and width must be positive and even (yuv420p video)")
+    return h, w
+
+
+def resolve_tasks(names: list[str]) -> list[str]:
+    from pvi_pipeline.sim import list_tasks
+
+    known = list_tasks()
+    tasks = known if "all" in names else list(dict.fromkeys(names))
+    unknown = [t for t in tasks if t not in known]
+    if unknown:
+        raise UserError(f"--task: unknown task(s) {unknown}; known: {', '.join(known)} (or 'all')")
+    return tasks
+
+
+def _check_resume(cfg: DemosConfig) -> None:
+    """Refuse to continue a folder made with other tasks, seed or image size."""
+    path = Path(cfg.out) / CONFIG_FILE
+    if not path.is_file():
+        return
+    saved = DemosConfig.model_validate(json.loads(path.read_text()))
+    for name in ("seed", "image_size"):
+        if getattr(saved, name) != getattr(cfg, name):
+            raise UserError(
+                f"{path}: existing dataset was made with {name}={getattr(saved, name)}, not "
+                f"{getattr(cfg, name)}; use the same value to continue it, or another --out"
+            )
+    if cfg.tasks[: len(saved.tasks)] != saved.tasks and saved.tasks[: len(cfg.tasks)] != cfg.tasks:
+        raise UserError(
+            f"{path}: existing dataset has tasks {saved.tasks}, not {cfg.tasks}; use another --out"
+        )
+
+
+def _record(env, seed: int, actions) -> tuple[dict, object, object, bool]:
+    """Replay `actions` from reset(seed) with rendering; frames/state are those seen before each action."""
+    import numpy as np
+
+    from pvi_pipeline.sim import replay
+
+    frames: dict[str, list] = {}
+    states = []
+
+    def keep(obs, action):
+        for view, img in obs["images"].items():
+            frames.setdefault(view, []).append(img)
+        states.append(obs["state"])
+
+    ok = replay(env, seed, actions, on_step=keep)
+    stacked = {v: np.stack(f) for v, f in frames.items()}
+    return stacked, np.stack(states).astype(np.float32), np.asarray(actions, np.float32), ok
+
+
+def run(cfg: DemosConfig) -> Path:
+    """Record the demos described by `cfg`; returns the dataset folder. Idempotent on re-run."""
+    from tqdm import tqdm
+
+    from pvi_pipeline.data.lerobot import LeRobotWriter
+    from pvi_pipeline.schemas.keys import VIEWS
+    from pvi_pipeline.sim import SimEnv, get_task, make_env, make_expert, rollout_expert
+
+    out = Path(cfg.out)
+    _check_resume(cfg)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / CONFIG_FILE).write_text(json.dumps(cfg.model_dump(), indent=2))
+
+    with LeRobotWriter(
+        out, fps=int(SimEnv.fps), views=list(VIEWS), image_size=tuple(cfg.image_size)
+    ) as writer:
+        done = {t: [r for r in writer.records if r["extra"].get("sim_task") == t] for t in cfg.tasks}
+        bar = tqdm(
+            total=cfg.episodes * len(cfg.tasks),
+            initial=sum(min(len(v), cfg.episodes) for v in done.values()),
+            unit="ep",
+            desc="demos",
+            dynamic_ncols=True,
+        )
+        for task in cfg.tasks:
+            records = done[task]
+            if len(records) >= cfg.episodes:
+                continue
+            spec = get_task(task)
+            base = cfg.seed * SEED_STRIDE
+            k = (max(r["seed"] for r in records) - base + 1) if records else 0
+            screen_env = make_env(task, image_size=tuple(cfg.image_size), render=False)
+            expert = make_expert(task, screen_env)
+            render_env = make_env(task, image_size=tuple(cfg.image_size), render=True)
+            kept, failed = len(records), 0
+            try:
+                while kept < cfg.episodes:
+                    if k >= cfg.attempts():
+                        raise UserError(
+                            f"task {task}: only {kept}/{cfg.episodes} successful expert episodes in "
+                            f"{cfg.attempts()} seeds; the expert may be broken for this task (or raise --max-attempts)"
+                        )
+                    seed = base + k
+                    k += 1
+                    actions, ok = rollout_expert(task, seed, env=screen_env, expert=expert)
+                    if not ok:
+                        failed += 1
+                        bar.set_postfix(task=task, failed=failed)
+                        continue
+                    frames, state, action, replay_ok = _record(render_env, seed, actions)
+                    if not replay_ok:  # replay is meant to be bit-exact; never store a failed demo
+                        failed += 1
+                        continue
+                    writer.add_episode(
+                        frames, state, action, task=spec.instruction, seed=seed, extra={"sim_task": task}
+                    )
+                    kept += 1
+                    bar.update(1)
+                    bar.set_postfix(task=task, failed=failed)
+            finally:
+                screen_env.close()
+                render_env.close()
+        bar.close()
+    if cfg.preview:
+        write_preview(out)
+    return out
+
+
+def _seed_rows(root: Path) -> list[dict]:
+    from pvi_pipeline.data.lerobot_format import SEEDS_FILE
+
+    path = root / SEEDS_FILE
+    return json.loads(path.read_text())["episodes"] if path.is_file() else []
+
+
+def write_preview(root: Path) -> Path:
+    """PNGs of each camera's first and middle frame and a side-by-side mp4, for the first episode
+    of each task, into root/preview/ (decoded from the dataset, so they show what training sees)."""
+    import numpy as np
+    from PIL import Image
+
+    from pvi_pipeline.data.lerobot import load_episode, open_dataset
+    from pvi_pipeline.data.video import write_video
+
+    info = open_dataset(root)
+    preview = root / "preview"
+    preview.mkdir(exist_ok=True)
+    sim_tasks = {r["episode_index"]: r.get("sim_task", "") for r in _seed_rows(root)}
+    first: dict[str, int] = {}
+    for ep in info.episodes:
+        first.setdefault(sim_tasks.get(ep) or info.locations[ep].tasks[0], ep)
+    for task, ep_index in first.items():
+        ep = load_episode(info, ep_index)
+        name = f"{task.replace(' ', '_')}_episode_{ep_index:06d}"
+        for view, frames in ep.frames.items():
+            Image.fromarray(frames[0]).save(preview / f"{name}_{view}_first.png")
+            Image.fromarray(frames[len(frames) // 2]).save(preview / f"{name}_{view}_middle.png")
+        side_by_side = np.concatenate([ep.frames[v] for v in ep.views], axis=2)  # [T, H, V*W, 3]
+        write_video(preview / f"{name}.mp4", side_by_side, ep.fps)
+    return preview
+
+
+def command(
+    task: list[str] = typer.Option(..., "--task", help="Sim task name; repeat for several, or 'all'."),
+    episodes: int = typer.Option(50, "--episodes", min=1, help="Successful episodes to record per task."),
+    out: Path = typer.Option(..., "--out", help="Output LeRobot v3.0 dataset folder (re-run to continue)."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Base seed; episode seeds are seed*100000 + k."),
+    image_size: str = typer.Option("240x320", "--image-size", help="Camera image size HxW (even numbers)."),
+    preview: bool = typer.Option(
+        False, "--preview", help="Also write PNGs and a side-by-side mp4 to OUT/preview/."
+    ),
+    max_attempts: int = typer.Option(
+        0, "--max-attempts", min=0, help="Seeds tried per task before giving up (0: 4*episodes+20)."
+    ),
+) -> None:
+    """Record scripted expert demos in MuJoCo as one (multi-task) LeRobot v3.0 dataset."""
+    cfg = DemosConfig(
+        tasks=resolve_tasks(task),
+        episodes=episodes,
+        out=str(out),
+        seed=seed,
+        image_size=parse_image_size(image_size),
+        preview=preview,
+        max_attempts=max_attempts,
+    )
+    root = run(cfg)
+    from pvi_pipeline.data.lerobot import open_dataset
+
+    info = open_dataset(root)
+    typer.echo(
+        f"{root}: {len(info.episodes)} episodes, {info.num_frames} frames, tasks {list(info.tasks.values())}"
+    )

@@ -1,0 +1,78 @@
+"""`pvi-pipeline eval`: closed-loop rollouts of a trained run (or a sanity policy) in MuJoCo.
+
+    pvi-pipeline eval --run runs/pvi --task transfer_cube,insertion --episodes 50 --seed 0 --out evals/pvi
+    pvi-pipeline eval --policy expert --task transfer_cube --episodes 10 --out evals/expert --workers 2
+    pvi-pipeline eval --run runs/pvi --task transfer_cube --out evals/pvi --scheduler tcp://10.0.0.1:8786
+
+Writes OUT/eval_config.json, OUT/rollouts.parquet (task, seed, success, steps, time_s, ... one row
+per rollout), OUT/eval_info.json (LeRobot's layout) and OUT/videos/<group>_<task>/eval_episode_<i>.mp4.
+Re-running the same command resumes: finished rollouts are skipped.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from pvi_pipeline.errors import UserError
+
+
+def _image_size(text: str | None) -> tuple[int, int] | None:
+    if not text:
+        return None
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise UserError(f"--image-size {text!r}: expected HxW, e.g. 240x320") from None
+    return h, w
+
+
+def command(
+    out: Path = typer.Option(..., "--out", help="Output folder (created; re-run the same command to resume)."),
+    task: str = typer.Option(..., "--task", help="Sim task name(s), comma separated (see pvi_pipeline.sim.list_tasks)."),
+    run: Path = typer.Option(None, "--run", help="Trained run directory (`pvi-pipeline train --out`)."),
+    policy: str = typer.Option(None, "--policy", help="Sanity policy instead of --run: expert, zero or random."),
+    episodes: int = typer.Option(10, "--episodes", help="Rollouts per task."),
+    seed: int = typer.Option(0, "--seed", help="Eval seed; rollout seeds start at 2**30 + seed (never a demo seed)."),
+    workers: int = typer.Option(1, "--workers", help="Local worker processes."),
+    scheduler: str = typer.Option(None, "--scheduler", help="Dask scheduler address (tcp://HOST:PORT)."),
+    max_steps: int = typer.Option(None, "--max-steps", help="Cap on env steps per rollout (default: the task's)."),
+    action_steps: int = typer.Option(None, "--action-steps", help="Actions executed per predicted chunk (default 8)."),
+    sample_steps: int = typer.Option(4, "--sample-steps", help="Euler steps of the flow-matching sampler."),
+    videos: int = typer.Option(2, "--videos", help="Record mp4s of the first N rollouts of each task."),
+    image_size: str = typer.Option(None, "--image-size", help="Camera HxW (default: the training dataset's)."),
+    device: str = typer.Option("cpu", "--device", help="Torch device of the policy."),
+) -> None:
+    """Evaluate a run (or the expert / zero / random sanity policy) in closed loop."""
+    from pydantic import ValidationError
+
+    from pvi_pipeline.evaluation.config import DEFAULT_ACTION_STEPS, EvalConfig
+    from pvi_pipeline.evaluation.runner import run_eval
+
+    try:
+        cfg = EvalConfig(
+            out=str(out),
+            tasks=[t.strip() for t in task.split(",") if t.strip()],
+            run=str(run) if run else None,
+            policy=policy or "run",
+            episodes=episodes,
+            seed=seed,
+            workers=workers,
+            scheduler=scheduler,
+            max_steps=max_steps,
+            action_steps=action_steps or DEFAULT_ACTION_STEPS,
+            sample_steps=sample_steps,
+            videos=videos,
+            image_size=_image_size(image_size),
+            device=device,
+        )
+    except ValidationError as err:
+        raise UserError(f"eval options: {'; '.join(e['msg'] for e in err.errors())}") from None
+    result = run_eval(cfg)
+    for t in result.eval_info["per_task"]:
+        m = t["metrics"]
+        lo, hi = m["pc_success_ci95"]
+        label = result.eval_info["labels"][t["task_id"]]
+        typer.echo(f"{label}: {m['pc_success']:.1f}% [{lo:.0f}-{hi:.0f}] ({m['n_success']}/{m['n_episodes']})")
+    typer.echo(f"overall: {result.eval_info['overall']['pc_success']:.1f}% -> {result.out}")

@@ -1,0 +1,91 @@
+"""`pvi-pipeline extract`: frozen V-JEPA2 / DINOv2 / VLM features of LeRobot datasets into a Zarr cache.
+
+    pvi-pipeline extract --dataset demos/transfer_cube --out caches/tc.zarr --encoder vjepa2-tiny
+    pvi-pipeline extract ... --workers 2                      # local processes
+    pvi-pipeline extract ... --scheduler tcp://head:8786      # a running Dask cluster
+    pvi-pipeline extract --dataset D --out S --encoder vjepa2-vitg-384 --frames 8 --dry-run
+
+Idempotent: re-running the same command skips committed episodes, redoes partial ones and
+leaves no temp files; several such processes (on several machines) can share one store. A store
+made with other settings is refused unless --overwrite. Layout: docs/cache_format.md.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from pvi_pipeline.errors import UserError
+
+
+def command(
+    dataset: list[Path] = typer.Option(..., "--dataset", help="LeRobot dataset folder (repeat for several)."),
+    out: Path = typer.Option(..., "--out", help="The cache store to write (a .zarr folder)."),
+    encoder: list[str] = typer.Option(
+        ["vjepa2-tiny"], "--encoder", help="Encoder preset (vjepa2-tiny, dinov2-tiny, vjepa2-vitg-384, dinov2-giant) or local HF folder; repeat for several."
+    ),
+    vlm: str = typer.Option("vlm-tiny", "--vlm", help="VLM preset (vlm-tiny, vlm-groot-n1.5) or folder; 'none' stores no VLM embeddings."),
+    frames: int = typer.Option(8, "--frames", help="Frames per window T (sampled at 4 fps, ending at the anchor frame)."),
+    anchor_stride: int = typer.Option(1, "--anchor-stride", help="One sample every K frames (K-fold smaller cache)."),
+    pool: int = typer.Option(1, "--pool", help="Average-pool P x P spatial tokens (P^2-fold smaller encoder features)."),
+    last_tubelet_only: bool = typer.Option(False, "--last-tubelet-only", help="V-JEPA2: keep only the newest tubelet's tokens."),
+    workers: int = typer.Option(1, "--workers", help="Local worker processes (each loads the models once)."),
+    scheduler: str | None = typer.Option(None, "--scheduler", help="Address of a running Dask scheduler, tcp://HOST:PORT."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Delete a store made with other settings and start again."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="Print units, samples, bytes and read bandwidth; write nothing."),
+    compress: bool = typer.Option(False, "--compress", help="Blosc-zstd level 1 + shuffle on large features (~1.2-1.8x smaller, slower reads)."),
+    lease_timeout: float = typer.Option(600.0, "--lease-timeout", help="Seconds after which an unrenewed unit claim is taken over."),
+    checkpoint_dir: Path | None = typer.Option(None, "--checkpoint-dir", help="Folder with real checkpoints (one sub-folder per preset)."),
+    device: str = typer.Option("cpu", "--device", help="Device for the encoders (cpu, cuda, cuda:1)."),
+    batch_size: int = typer.Option(16, "--batch-size", help="Windows per encoder forward."),
+    threads: int | None = typer.Option(None, "--threads", help="Torch threads per worker (default: cores / workers)."),
+    samples_per_s: float = typer.Option(100.0, "--samples-per-s", help="Trainer speed for the dry-run bandwidth estimate."),
+) -> None:
+    """Extract frozen encoder features of every episode into a Zarr cache (one work unit per episode)."""
+    from pvi_pipeline.cache.extraction import ExtractJob
+
+    job = ExtractJob(
+        datasets=[str(d) for d in dataset],
+        out=str(out),
+        encoders=list(encoder),
+        vlm=None if vlm.lower() == "none" else vlm,
+        frames=frames,
+        anchor_stride=anchor_stride,
+        pool=pool,
+        last_tubelet_only=last_tubelet_only,
+        compress=compress,
+        lease_timeout_s=lease_timeout,
+        checkpoint_dir=str(checkpoint_dir) if checkpoint_dir else None,
+        device=device,
+        batch_size=batch_size,
+        torch_threads=threads,
+    )
+    text, failed = run(job, workers=workers, scheduler=scheduler, overwrite=overwrite, dry_run=dry_run, samples_per_s=samples_per_s)
+    typer.echo(text)
+    if failed:
+        raise typer.Exit(1)
+
+
+def run(job, workers: int = 1, scheduler=None, overwrite: bool = False, dry_run: bool = False, progress: bool = True, samples_per_s: float = 100.0) -> tuple[str, int]:
+    """Plan, create the store, run the units, rebuild the manifest. Returns (summary, failed units)."""
+    from pvi_pipeline.cache import extraction as ex
+    from pvi_pipeline.cache.ledger import write_json_atomic
+    from pvi_pipeline.cache.status import plan_text
+
+    if workers < 1:
+        raise UserError(f"--workers must be >= 1, got {workers}")
+    plan = ex.make_plan(job)
+    if dry_run:
+        return plan_text(plan.layout, plan.units, samples_per_s), 0
+    store = ex.prepare_store(job, plan, overwrite=overwrite)
+    write_json_atomic(Path(job.out) / "extract.json", job.model_dump(mode="json"))
+    if scheduler is not None:
+        results = ex.run_dask(job, store, scheduler, progress)
+    elif workers > 1:
+        results = ex.run_workers(job, store, workers, progress)
+    else:
+        results = ex.run_local(job, store, progress)
+    store.rebuild_manifest()
+    store.sweep_litter()
+    return ex.summarize(store, results)

@@ -1,0 +1,41 @@
+"""`pvi-pipeline quickstart`: the whole idea, end to end, on CPU defaults.
+
+demos (a memory task + a standard task) → extract (tiny V-JEPA2 + tiny VLM) → train `base` on
+the multi-task mixture → fine-tune `none` and `pvi` from it → closed-loop eval of both → report.
+It is the built-in `quickstart` experiment; re-running the same command continues.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import typer
+
+
+def command(
+    out: Path = typer.Option(Path("quickstart_out"), "--out", help="Folder for every artifact (datasets, cache, runs, evals, report)."),
+    scale: float = typer.Option(1.0, "--scale", help="Multiply demos, training steps and rollouts (e.g. 0.2 for a smoke run)."),
+) -> None:
+    """Run demos → extract → train base → fine-tune none and PVI → eval → report, on CPU.
+
+    Takes about the time stated in the README on a 2-core machine. Interrupt it at any point and
+    run the same command again: every stage continues where it stopped.
+    """
+    from pvi_pipeline.stages.experiment import load_experiment, plan_experiment, run_plan
+
+    t0 = time.perf_counter()
+    cfg = load_experiment("quickstart").scaled(scale)
+    plan = plan_experiment(cfg, out)
+    run_plan(plan, cfg, out)
+    minutes = (time.perf_counter() - t0) / 60
+
+    typer.secho(f"\nquickstart finished in {minutes:.1f} min. Where things are:", bold=True)
+    rows = [("demo dataset (LeRobot v3.0)", plan.steps[0].output)]
+    rows += [(s.title, s.output) for s in plan.steps[1:]]
+    for title, path in rows:
+        typer.echo(f"  {title:<28} {path}")
+    summary = plan.report / "summary.md"
+    if summary.exists():
+        typer.echo("\n" + summary.read_text())
+    typer.echo(f"full report: {plan.report / 'report.md'}")

@@ -1,0 +1,88 @@
+"""`pvi-pipeline train`: train an action head or an injection method from feature caches.
+
+    pvi-pipeline train --cache caches/demo --method base --out runs/base --steps 2000
+    pvi-pipeline train --cache caches/demo --method pvi --init runs/base --aux vjepa2 --out runs/pvi
+    pvi-pipeline train ... --out runs/pvi --resume             # continue from the last checkpoint
+    torchrun --nproc-per-node 2 -m pvi_pipeline train ...      # data parallel (gloo CPU / NCCL GPU)
+
+Writes `runs/NAME/` (config.json, checkpoints/<step>/, metrics.jsonl, loss.png). Re-running with
+`--resume` continues exactly where the last complete checkpoint left off; SIGTERM / SIGUSR1 save
+a checkpoint and exit cleanly.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+
+def command(
+    cache: list[Path] = typer.Option(..., "--cache", help="Feature cache store (repeat for a multi-task mixture)."),
+    method: str = typer.Option(
+        ..., help="base | none | pvi | concat | controlnet | referencenet | controlvla."
+    ),
+    out: Path = typer.Option(..., help="Run directory to write (runs/NAME)."),
+    preset: str = typer.Option("tiny", help="Action-head size: tiny (CPU) or groot-n1.5 (paper)."),
+    init: str = typer.Option(
+        None, help="Base to fine-tune: a base run dir, one of its checkpoints, or an N1.5 action-head .safetensors."
+    ),
+    aux: list[str] = typer.Option(
+        None, "--aux", help="Cached encoder feature for the injection method (repeatable; default all)."
+    ),
+    steps: int = typer.Option(20_000, help="Optimizer steps (paper: 20k)."),
+    batch_size: int = typer.Option(32, help="Global batch size, split over data-parallel ranks."),
+    lr: float = typer.Option(1e-4, help="Peak learning rate (linear warmup 5%, then cosine)."),
+    checkpoint_every: int = typer.Option(1000, help="Checkpoint every N steps (and at the end)."),
+    log_every: int = typer.Option(10, help="metrics.jsonl line every N steps."),
+    seed: int = typer.Option(42, help="Seed for init, data order, noise and dropout."),
+    task_weights: list[float] = typer.Option(
+        None, "--task-weights", help="Sampling weight per --cache, in the same order (repeatable)."
+    ),
+    no_zero_init: bool = typer.Option(False, "--no-zero-init", help="Ablation: random-init projector/injectors."),
+    freeze_projector: bool = typer.Option(False, "--freeze-projector", help="Ablation: freeze the aux projector."),
+    dropout: float = typer.Option(None, help="Override the preset's dropout (N1.5: 0.2)."),
+    device: str = typer.Option(None, help="cpu | cuda (default: cuda if available)."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Delete --out and start again."),
+) -> None:
+    """Train from the feature cache; checkpoints are atomic and --resume is exact."""
+    from pydantic import ValidationError
+
+    from pvi_pipeline.errors import UserError
+    from pvi_pipeline.schemas.run import TrainConfig
+    from pvi_pipeline.training.session import train
+
+    try:
+        cfg = TrainConfig(
+            caches=[str(c) for c in cache],
+            method=method,
+            out=str(out),
+            preset=preset,
+            init=init,
+            aux=list(aux or []),
+            steps=steps,
+            batch_size=batch_size,
+            lr=lr,
+            checkpoint_every=checkpoint_every,
+            log_every=log_every,
+            seed=seed,
+            task_weights=list(task_weights) if task_weights else None,
+            zero_init=not no_zero_init,
+            freeze_projector=freeze_projector,
+            dropout=dropout,
+        )
+    except ValidationError as err:
+        first = err.errors()[0]
+        field = ".".join(str(x) for x in first["loc"]) or "options"
+        raise UserError(f"train: {field}: {first['msg']}") from None
+    result = train(cfg, resume=resume, overwrite=overwrite, device=device)
+    import os
+
+    if int(os.environ.get("RANK", "0")) == 0:
+        state = "pre-empted, checkpoint saved" if result.preempted else "done"
+        loss = f"{result.last_loss:.4f}" if result.last_loss is not None else "-"
+        typer.echo(
+            f"{out}: {state} at step {result.step}/{cfg.steps}; last loss {loss}; "
+            f"{result.steps_per_s:.2f} steps/s; data wait {100 * result.data_wait_share:.1f}%"
+        )

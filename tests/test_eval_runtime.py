@@ -1,0 +1,106 @@
+"""The policy runtime on real trained runs (tiny preset): chunked re-planning, determinism,
+unseen-task labelling, demo-seed checks, and a report with parameters and loss curves."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+import eval_pipeline_helpers as helpers  # noqa: E402
+
+from pvi_pipeline.errors import UserError  # noqa: E402
+from pvi_pipeline.evaluation.config import EvalConfig  # noqa: E402
+from pvi_pipeline.evaluation.report import build_report  # noqa: E402
+from pvi_pipeline.evaluation.runner import run_eval  # noqa: E402
+from pvi_pipeline.evaluation.runtime import RunPolicy  # noqa: E402
+from pvi_pipeline.evaluation.seeds import EVAL_SEED_BASE  # noqa: E402
+
+# The demo is recorded with a seed inside the eval range on purpose, to test the overlap check.
+DEMO_SEED = EVAL_SEED_BASE + 1
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runtime")
+    dataset = helpers.make_dataset(root, steps=30, seed=DEMO_SEED)
+    cache = helpers.make_cache(dataset, root, anchor_stride=2)
+    base = helpers.make_run(cache, root, "base", steps=3)
+    pvi = helpers.make_run(cache, root, "pvi", init=base, steps=3, aux=["vjepa2"])
+    return root, base, pvi
+
+
+def _rollout_actions(policy, seed, steps=20):
+    from pvi_pipeline.sim import get_task, make_env
+
+    env = make_env(helpers.TASK, image_size=helpers.IMAGE_SIZE, render=True)
+    obs = env.reset(seed)
+    policy.reset(env, get_task(helpers.TASK), seed)
+    actions = []
+    for _ in range(steps):
+        actions.append(policy.act(obs))
+        obs = env.step(actions[-1])
+    env.close()
+    return np.stack(actions)
+
+
+def test_runtime_replans_every_action_steps_and_is_seeded(runs):
+    _, _, pvi = runs
+    policy = RunPolicy.from_run(pvi, action_steps=8, sample_steps=4)
+    assert [e.name for e in policy.encoders] == ["vjepa2"] and policy.vlm is not None
+    a = _rollout_actions(policy, seed=EVAL_SEED_BASE + 7)
+    assert len(policy.plan_s) == 3  # steps 0, 8, 16 of 20
+    assert a.shape == (20, 14) and a.dtype == np.float32 and np.isfinite(a).all()
+    # Unnormalized with the run's action stats: inside the training actions' range (min-max).
+    stats = json.loads((pvi / "config.json").read_text())["stats"]["action"]
+    assert (a >= np.array(stats["min"]) - 1e-4).all() and (a <= np.array(stats["max"]) + 1e-4).all()
+    # The sampler is seeded by the rollout seed: same seed -> same actions, other seed -> other.
+    assert np.array_equal(a, _rollout_actions(policy, seed=EVAL_SEED_BASE + 7))
+    assert not np.array_equal(a, _rollout_actions(policy, seed=EVAL_SEED_BASE + 8))
+    every_step = RunPolicy.from_run(pvi, action_steps=1, sample_steps=4)
+    _rollout_actions(every_step, seed=EVAL_SEED_BASE + 7, steps=5)
+    assert len(every_step.plan_s) == 5
+    with pytest.raises(UserError, match="action horizon"):
+        RunPolicy.from_run(pvi, action_steps=17)
+
+
+def test_eval_of_unseen_task_is_allowed_and_labelled_and_report_builds(runs, tmp_path):
+    root, base, pvi = runs
+    evals = []
+    for run in (base, pvi):
+        cfg = EvalConfig(out=str(tmp_path / run.name), run=str(run), tasks=["transfer_cube", "insertion"],
+                         episodes=1, seed=10, max_steps=12, videos=1, progress=False)
+        result = run_eval(cfg)
+        rows = {r["task"]: r for r in result.table.to_pylist()}
+        assert rows["transfer_cube"]["in_training_tasks"] is True
+        assert rows["insertion"]["in_training_tasks"] is False
+        assert result.eval_info["labels"]["insertion"] == "insertion (unseen)"
+        assert rows["insertion"]["steps"] == 12 and rows["insertion"]["video"]
+        saved = json.loads((tmp_path / run.name / "eval_config.json").read_text())
+        assert saved["image_size"] == list(helpers.IMAGE_SIZE)  # the training dataset's frames
+        assert saved["method"] == json.loads((run / "config.json").read_text())["train"]["method"]
+        evals.append(result.out)
+
+    report = build_report(evals, tmp_path / "report", baseline="run-base")
+    text = report.read_text()
+    assert "| Task | run-base (base) | run-pvi (pvi) |" in text
+    assert f"`insertion` |" in text and "(0/1) †" in text
+    assert "Δ vs. run-base (pp)" in text
+    # Parameter breakdown in the paper's rows: PVI trains a plug-in branch, its main DiT is frozen.
+    lines = {line.split("|")[1].strip(): line for line in text.splitlines() if line.startswith("|")}
+    assert "Plug-in branch" in lines and "Main DiT" in lines
+    pvi_branch = lines["Plug-in branch"].split("|")[3]
+    assert not pvi_branch.strip().startswith("0 ")
+    assert (tmp_path / "report" / "loss.png").stat().st_size > 1000
+    assert "![loss curves](loss.png)" in text
+
+
+def test_rollout_seeds_never_reuse_a_training_demo_seed(runs, tmp_path):
+    _, _, pvi = runs
+    # --seed 0: rollout seeds 2**30, 2**30 + 1, ... and the demo used 2**30 + 1.
+    with pytest.raises(UserError, match="training demos"):
+        run_eval(EvalConfig(out=str(tmp_path / "clash"), run=str(pvi), tasks=["transfer_cube"], episodes=2,
+                            seed=0, progress=False))
+    assert not (tmp_path / "clash" / "rollouts.parquet").exists()

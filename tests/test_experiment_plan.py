@@ -1,0 +1,69 @@
+"""The experiment planner: studies share artifacts, every step is a real CLI command."""
+
+from pathlib import Path
+
+import pytest
+
+from pvi_pipeline.errors import UserError
+from pvi_pipeline.stages.experiment import builtin_experiments, load_experiment, plan_experiment
+
+STUDIES = ["injection", "encoders", "frames", "stabilization", "multitask", "quickstart"]
+
+
+def test_every_study_is_built_in_and_valid():
+    known = builtin_experiments()
+    for name in STUDIES:
+        assert name in known
+        cfg = load_experiment(name)
+        assert cfg.name == name
+        assert cfg.baseline in {r.name for r in cfg.runs}
+
+
+def test_studies_share_dataset_cache_and_base_run(tmp_path: Path):
+    inj = plan_experiment(load_experiment("injection"), tmp_path)
+    enc = plan_experiment(load_experiment("encoders"), tmp_path)
+    outputs = lambda plan, cmd: {s.output for s in plan.steps if s.argv[0] == cmd}  # noqa: E731
+    assert outputs(inj, "demos") == outputs(enc, "demos")
+    assert outputs(inj, "extract") == outputs(enc, "extract")
+    base = lambda plan: {s.output for s in plan.steps if "base" in s.argv}  # noqa: E731
+    assert base(inj) == base(enc) and len(base(inj)) == 1
+    # The same fine-tune (none, and pvi on vjepa2) is the same run folder in both studies.
+    assert inj.evals["none"] == enc.evals["none"]
+    assert inj.evals["pvi"] == enc.evals["pvi-vjepa2"]
+
+
+def test_each_artifact_is_planned_once_and_in_dependency_order(tmp_path: Path):
+    plan = plan_experiment(load_experiment("frames"), tmp_path)
+    outs = [s.output for s in plan.steps]
+    assert len(outs) == len(set(outs))
+    # frames 2/4/16 need their own caches; 8 frames is the shared one: 4 caches, 1 base run.
+    assert sum(s.argv[0] == "extract" for s in plan.steps) == 4
+    assert sum("base" in s.argv for s in plan.steps) == 1
+    produced: set[str] = set()
+    for step in plan.steps:
+        for flag in ("--dataset", "--cache", "--init", "--run"):
+            if flag in step.argv:
+                assert step.argv[step.argv.index(flag) + 1] in produced, (step.title, flag)
+        produced.add(str(step.output))
+    assert plan.steps[-1].argv[0] == "report"
+
+
+def test_scale_multiplies_episodes_steps_and_rollouts():
+    cfg = load_experiment("quickstart")
+    half = cfg.scaled(0.5)
+    assert half.demos.episodes == round(cfg.demos.episodes * 0.5)
+    assert half.base.steps == round(cfg.base.steps * 0.5)
+    assert half.eval.episodes == round(cfg.eval.episodes * 0.5)
+    assert cfg.scaled(0.001).demos.episodes == 1
+
+
+def test_unknown_study_names_the_known_ones():
+    with pytest.raises(UserError, match="injection"):
+        load_experiment("no-such-study")
+
+
+def test_config_file_errors_name_the_file(tmp_path: Path):
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"name": "x", "demos": {"tasks": ["a"]}, "runs": [{"name": "a", "method": "none"}, {"name": "a", "method": "pvi"}]}')
+    with pytest.raises(UserError, match="(?s)bad.json.*unique"):
+        load_experiment(str(bad))

@@ -1,0 +1,180 @@
+"""extract: crash + resume, cooperating workers, Dask, fingerprints, bad input, dry-run sizes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from _extract_fixtures import array_digests, make_dataset
+
+from pvi_pipeline.cache import CacheStore, store_status
+from pvi_pipeline.cache.extraction import ExtractJob, Extractor, make_plan, prepare_store, run_local
+from pvi_pipeline.errors import UserError
+from pvi_pipeline.stages.extract import run
+
+
+def _job(ds, out, **kw) -> ExtractJob:
+    base = dict(datasets=[str(d) for d in ds], out=str(out), encoders=["vjepa2-tiny"], vlm=None, frames=2, anchor_stride=2, batch_size=8)
+    return ExtractJob(**(base | kw))
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return make_dataset(tmp_path_factory.mktemp("ds") / "ds", episodes=3, length=8)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory, dataset):
+    """An uninterrupted run (all its arrays hashed)."""
+    out = tmp_path_factory.mktemp("ref") / "ref.zarr"
+    text, failed = run(_job([dataset], out), progress=False)
+    assert failed == 0
+    return out, array_digests(out)
+
+
+def test_store_contents_and_rerun_is_noop(reference, dataset):
+    out, digests = reference
+    store = CacheStore.open(out)
+    assert store.manifest().num_rows == sum(len(range(0, n, 2)) for n in (8, 9, 10))
+    assert set(store.stats) == {"state", "action"} and set(store.stats["state"]) >= {"mean", "std", "min", "max", "q01", "q99"}
+    assert store.layout.features["vjepa2"].large and not store.layout.features["state"].large
+    text, failed = run(_job([dataset], out), progress=False)
+    assert failed == 0 and "0 units extracted now" in text
+    assert array_digests(out) == digests
+    assert "3 done, 0 claimed, 0 failed, 0 pending" in store_status(out)
+
+
+_KILL_SCRIPT = """
+import sys, torch
+torch.set_num_threads(1)
+from pvi_pipeline.cache.extraction import ExtractJob
+from pvi_pipeline.stages.extract import run
+run(ExtractJob.model_validate_json(sys.argv[1]), progress=False)
+"""
+
+
+def test_sigkill_then_rerun_is_byte_identical(tmp_path, dataset, reference):
+    out = tmp_path / "killed.zarr"
+    job = _job([dataset], out)
+    proc = subprocess.Popen([sys.executable, "-c", _KILL_SCRIPT, job.model_dump_json()])
+    done_dir = out / "_ledger" / "done"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if done_dir.exists() and any(done_dir.glob("*.json")):
+            break
+        time.sleep(0.01)
+    assert proc.poll() is None, "extract finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    store = CacheStore.open(out)
+    committed = [u.id for u in store.units() if store.is_committed(u.id)]
+    assert 1 <= len(committed) < 3
+    text, failed = run(job, progress=False)
+    assert failed == 0
+    assert array_digests(out) == reference[1]
+    litter = [p for p in out.rglob("*") if p.name.startswith(".tmp-") or p.name.endswith(".partial")]
+    assert litter == []
+
+
+def test_two_concurrent_workers_split_the_units(tmp_path, dataset, reference):
+    out = tmp_path / "pair.zarr"
+    job = _job([dataset], out)
+    store = prepare_store(job, make_plan(job))
+    extractors = [Extractor(job, store) for _ in range(2)]
+    results: list = [None, None]
+
+    def work(i):
+        results[i] = run_local(job, CacheStore.open(out), progress=False, extractor=extractors[i])
+
+    threads = [threading.Thread(target=work, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    done = [[r.unit for r in rs if r.status == "done"] for rs in results]
+    assert sorted(done[0] + done[1]) == sorted(u.id for u in store.units())  # none lost, none twice
+    store.rebuild_manifest()
+    assert array_digests(out) == reference[1]
+
+
+def test_dask_local_cluster_equals_local_run(tmp_path, dataset, reference):
+    from distributed import Client, LocalCluster
+
+    out = tmp_path / "dask.zarr"
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, Client(cluster) as client:
+        text, failed = run(_job([dataset], out), scheduler=client, progress=False)
+    assert failed == 0
+    assert array_digests(out) == reference[1]
+
+
+def test_fingerprint_mismatch_is_refused(tmp_path, dataset, reference):
+    out, _ = reference
+    with pytest.raises(UserError, match="other settings"):
+        run(_job([dataset], out, frames=3), progress=False)
+    copy = tmp_path / "over.zarr"
+    run(_job([dataset], copy, anchor_stride=4), progress=False)
+    text, failed = run(_job([dataset], copy), overwrite=True, progress=False)
+    assert failed == 0 and array_digests(copy) == reference[1]
+
+
+def test_corrupt_episode_fails_alone(tmp_path):
+    from typer import Typer
+    from typer.testing import CliRunner
+
+    from pvi_pipeline.stages.extract import command
+
+    ds = make_dataset(tmp_path / "ds", episodes=3, length=8, seed=5)
+    video = sorted((ds / "videos").rglob("*.mp4"))
+    bad = [v for v in video if "file-001" in v.name][0]  # episode 1, one camera
+    bad.write_bytes(bad.read_bytes()[:200])
+    out = tmp_path / "bad.zarr"
+    app = Typer()
+    app.command()(command)
+    args = ["--dataset", str(ds), "--out", str(out), "--vlm", "none", "--frames", "2", "--anchor-stride", "4"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 1, res.output
+    assert "1 failed" in res.output and "episode 1" in res.output and bad.name in res.output
+    store = CacheStore.open(out)
+    assert [u.id for u in store.units() if store.is_committed(u.id)] == ["00_000000", "00_000002"]
+    assert set(store.manifest().column("episode_index").to_pylist()) == {0, 2}
+    assert "1 failed" in store_status(out)
+    before = array_digests(out)
+    res = CliRunner().invoke(app, args)  # still broken: fails again, committed units untouched
+    assert res.exit_code == 1 and array_digests(out) == before
+
+
+def test_stale_lease_is_taken_over(tmp_path, dataset, reference):
+    out = tmp_path / "stale.zarr"
+    job = _job([dataset], out, lease_timeout_s=1.0)
+    store = prepare_store(job, make_plan(job))
+    dead = store.ledger.claim("00_000001")  # a worker that claimed and died
+    assert dead is not None and store.ledger.claim("00_000001") is None
+    old = time.time() - 10
+    os.utime(dead.path, (old, old))
+    results = run_local(job, store, progress=False)
+    assert {r.unit: r.status for r in results}["00_000001"] == "done"
+    assert not dead.is_current()
+    store.rebuild_manifest()
+    assert array_digests(out) == reference[1]
+
+
+def test_several_datasets_get_unique_units_and_keep_tasks(tmp_path, dataset):
+    other = make_dataset(tmp_path / "ds2", episodes=2, length=8, seed=3, task="task b")
+    job = _job([dataset, other], tmp_path / "multi.zarr", anchor_stride=8)
+    plan = make_plan(job)
+    ids = [u.id for u in plan.units]
+    assert len(ids) == len(set(ids)) == 5
+    assert [d.tasks for d in plan.layout.datasets] == [{0: "task a"}, {0: "task b"}]
+
+
+def test_dry_run_shows_paper_sizes(dataset):
+    job = _job([dataset], "/nonexistent/never.zarr", encoders=["vjepa2-vitg-384"], vlm=None, frames=8, anchor_stride=1, device="cuda")
+    text, failed = run(job, dry_run=True)
+    assert "19.5 MB" in text and "bfloat16" in text and "[6912, 1408]" in text
+    assert not Path("/nonexistent/never.zarr").exists()

@@ -1,0 +1,80 @@
+"""`report` from two real eval dirs: table with averages, Δ and Wilson intervals, PNG charts, CLI."""
+
+import json
+import struct
+
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from pvi_pipeline.errors import UserError
+from pvi_pipeline.evaluation.config import EvalConfig
+from pvi_pipeline.evaluation.report import build_report
+from pvi_pipeline.evaluation.runner import run_eval
+from pvi_pipeline.evaluation.wilson import wilson_interval
+from pvi_pipeline.stages import eval as eval_stage
+from pvi_pipeline.stages import report as report_stage
+
+
+def _png_size(path):
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    return struct.unpack(">II", data[16:24])
+
+
+@pytest.fixture(scope="module")
+def two_evals(tmp_path_factory):
+    root = tmp_path_factory.mktemp("evals")
+    app = typer.Typer()
+    app.command()(eval_stage.command)
+    runner = CliRunner()
+    for name in ("zero", "expert"):
+        res = runner.invoke(app, ["--policy", name, "--task", "transfer_cube", "--episodes", "2", "--videos", "0",
+                                  "--image-size", "48x64", "--out", str(root / name)])
+        assert res.exit_code == 0, res.output
+        assert "transfer_cube" in res.output and "overall" in res.output
+    return root / "zero", root / "expert"
+
+
+def test_report_from_two_eval_dirs(two_evals, tmp_path):
+    zero, expert = two_evals
+    report = build_report([zero, expert], tmp_path / "report", baseline="zero")
+    text = report.read_text()
+    assert "| Task | zero (zero) | expert (expert) |" in text
+    rows = {line.split("|")[1].strip(): line for line in text.splitlines() if line.startswith("|")}
+    expert_rate = json.loads((expert / "eval_info.json").read_text())["overall"]["pc_success"]
+    assert "`transfer_cube`" in rows
+    lo, hi = wilson_interval(0, 2)
+    assert f"0.0 [{100 * lo:.0f}–{100 * hi:.0f}] (0/2)" in rows["`transfer_cube`"]
+    assert f"{expert_rate:.1f}" in rows["**Average success**"]
+    assert f"{expert_rate - 0.0:+.2f}" in rows["Δ vs. zero (pp)"]
+    assert "![success per task](success.png)" in text
+    w, h = _png_size(tmp_path / "report" / "success.png")
+    assert w > 100 and h > 100
+    data = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert data["expert"]["tasks"]["transfer_cube"]["n"] == 2
+
+
+def test_report_cli_and_errors(two_evals, tmp_path):
+    zero, expert = two_evals
+    app = typer.Typer()
+    app.command()(report_stage.command)
+    res = CliRunner().invoke(app, [str(zero), str(expert), "--out", str(tmp_path / "r"), "--baseline", "expert"])
+    assert res.exit_code == 0, res.output
+    assert "Δ vs. expert (pp)" in (tmp_path / "r" / "report.md").read_text()
+    with pytest.raises(UserError, match="baseline"):
+        build_report([zero, expert], tmp_path / "r2", baseline="nope")
+    with pytest.raises(UserError, match="not an eval folder"):
+        build_report([tmp_path], tmp_path / "r3")
+
+
+def test_eval_cli_rejects_bad_options(tmp_path):
+    app = typer.Typer()
+    app.command()(eval_stage.command)
+    res = CliRunner().invoke(app, ["--task", "transfer_cube", "--out", str(tmp_path / "x")])
+    assert isinstance(res.exception, UserError) and "--run" in str(res.exception)
+    res = CliRunner().invoke(app, ["--policy", "zero", "--task", "no_such_task", "--out", str(tmp_path / "y")])
+    assert isinstance(res.exception, UserError) and "known tasks" in str(res.exception)
+    with pytest.raises(UserError, match="exclusive"):
+        run_eval(EvalConfig(out=str(tmp_path / "z"), tasks=["transfer_cube"], policy="zero", workers=2,
+                            scheduler="tcp://127.0.0.1:1"))

@@ -1,0 +1,99 @@
+"""sim tasks: registry, strict success checks, scripted experts and bit-exact replay."""
+
+import numpy as np
+import pytest
+
+from pvi_pipeline.errors import UserError
+from pvi_pipeline.sim import get_task, list_tasks, make_env, make_expert, replay, rollout_expert
+from pvi_pipeline.sim.env import HOME_ACTION
+from pvi_pipeline.sim.tasks.base import Plan
+
+TASKS = list_tasks()
+
+
+def test_registry_lists_the_suite():
+    for name in ("transfer_cube", "insertion", "press_button", "press_then_pick", "stack_cubes", "lift_bar"):
+        assert name in TASKS
+        spec = get_task(name)
+        assert spec.name == name and spec.family and spec.instruction and 0 < spec.max_steps <= 300
+
+
+def test_unknown_task_lists_known_ones():
+    with pytest.raises(UserError, match="transfer_cube"):
+        get_task("fold_laundry")
+
+
+@pytest.fixture(scope="module")
+def envs():
+    return {name: make_env(name, render=False) for name in TASKS}
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_do_nothing_is_not_success(envs, task):
+    env = envs[task]
+    env.reset(0)
+    for _ in range(env.max_steps):
+        env.step(HOME_ACTION)
+    assert not env.success()
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_expert_succeeds_and_replay_is_bit_exact(envs, task):
+    env = envs[task]
+    expert = make_expert(task, env)
+    for seed in (0, 1):
+        actions, ok = rollout_expert(task, seed, env=env, expert=expert)
+        assert actions.shape == (env.max_steps, 14) and actions.dtype == np.float32
+        assert ok, f"{task} expert failed on seed {seed}"
+        qpos = env.data.qpos.copy()
+        assert replay(env, seed, actions)
+        np.testing.assert_array_equal(env.data.qpos, qpos)
+
+
+def test_press_then_pick_needs_the_press(envs):
+    # Negative control of the memory task: the right arm lifts the cube but the left arm never
+    # presses. The lift alone must be scored a failure.
+    env = envs["press_then_pick"]
+    expert = make_expert("press_then_pick", env)
+    task = env.task
+    original = task.plan
+    task.plan = lambda data: Plan(left=[], right=original(data).right)
+    try:
+        _, ok = rollout_expert("press_then_pick", 0, env=env, expert=expert)
+    finally:
+        task.plan = original
+    assert task.cube_lifted(env.data), "negative control should still lift the cube"
+    assert task.pressed_at is None and not ok
+
+
+def test_press_then_pick_button_springs_back(envs):
+    env = envs["press_then_pick"]
+    rollout_expert("press_then_pick", 0, env=env)
+    from pvi_pipeline.sim.tasks import buttons
+
+    assert env.task.pressed_at is not None
+    assert buttons.depth(env.data, "button") < 0.002  # the end frame does not show the press
+
+
+def test_expert_for_wrong_env_is_rejected(envs):
+    with pytest.raises(ValueError, match="insertion"):
+        make_expert("transfer_cube", envs["insertion"])
+
+
+def test_rendered_replay_matches_unrendered(envs):
+    actions, ok = rollout_expert("transfer_cube", 0, env=envs["transfer_cube"])
+    qpos = envs["transfer_cube"].data.qpos.copy()
+    rendered = make_env("transfer_cube", image_size=(32, 32), render=True)
+    frames = []
+    assert replay(rendered, 0, actions, on_step=lambda obs, action: frames.append(obs["images"]["cam_high"]))
+    np.testing.assert_array_equal(rendered.data.qpos, qpos)
+    assert len(frames) == len(actions)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", TASKS)
+def test_expert_success_over_50_seeds(envs, task):
+    env = envs[task]
+    expert = make_expert(task, env)
+    wins = sum(rollout_expert(task, seed, env=env, expert=expert)[1] for seed in range(50))
+    assert wins >= 48, f"{task}: {wins}/50"
