@@ -29,8 +29,10 @@ def bench_read(root: Path) -> None:
     from pvi_pipeline.data import video
     from pvi_pipeline.data.lerobot import load_episode, open_dataset
 
+    open_dataset(root)  # first call pays the pyarrow imports
     t0 = time.perf_counter()
     info = open_dataset(root)
+    ident = info.identity
     t_open = time.perf_counter() - t0
     video.DECODE_COUNTS.clear()
     t0 = time.perf_counter()
@@ -45,7 +47,7 @@ def bench_read(root: Path) -> None:
         f"(videos {sizes['videos'] / n / 1e6:.2f} MB, data {sizes['data'] / n / 1e3:.1f} kB, meta {sizes['meta'] / n / 1e3:.1f} kB)"
     )
     print(
-        f"  open_dataset {t_open * 1e3:.1f} ms; load_episode {t_read / n:.3f} s/episode "
+        f"  open_dataset + identity ({ident}) {t_open * 1e3:.1f} ms; load_episode {t_read / n:.3f} s/episode "
         f"({sum(video.DECODE_COUNTS.values()) / t_read:.0f} decoded frames/s, "
         f"{sum(video.DECODE_COUNTS.values())} frames decoded for {info.num_frames * len(info.views)} needed)"
     )

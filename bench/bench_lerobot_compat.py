@@ -15,6 +15,7 @@ query of history frames 0.25 s apart (the window the feature cache uses) resolve
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -78,17 +79,18 @@ def main() -> int:
         print(line)
     del data
 
+    # LeRobot requires delta_timestamps on the 1/fps grid; 0.25 s at 50 fps is 12.5 frames, so use
+    # the frames data.windows picks for 4 fps (ties to the later frame): -0.74, -0.5, -0.24, 0.
     key = meta.camera_keys[0]
-    hist = LeRobotDataset(
-        "local/pvi_demos", root=args.root, delta_timestamps={key: [-0.75, -0.5, -0.25, 0.0]}
-    )
+    deltas = [-math.ceil(k * ds.fps / 4 - 0.5) / ds.fps for k in (3, 2, 1, 0)]  # frames back, ties later
+    hist = LeRobotDataset("local/pvi_demos", root=args.root, delta_timestamps={key: deltas})
     item = hist[stop - 1]
     print(
-        f"delta_timestamps window on {key}: shape {tuple(item[key].shape)}, pad mask {item[f'{key}_is_pad'].tolist()}"
+        f"delta_timestamps {deltas} on {key}: shape {tuple(item[key].shape)}, pad {item[f'{key}_is_pad'].tolist()}"
     )
     item = hist[start]
     print(
-        f"  at the episode's first frame: pad mask {item[f'{key}_is_pad'].tolist()} (history before the start is padding)"
+        f"  at the episode's first frame: pad {item[f'{key}_is_pad'].tolist()} (history before the start is padding)"
     )
     print("RESULT:", "OK" if failures == 0 else f"{failures} mismatches")
     return 1 if failures else 0

@@ -26,7 +26,13 @@ app = typer.Typer(
 )
 
 # (command name, module under pvi_pipeline.stages). One line per stage.
-COMMANDS: list[tuple[str, str]] = []
+COMMANDS: list[tuple[str, str]] = [
+    ("tasks", "tasks"),
+    ("params", "params"),
+    ("status", "status"),
+    ("experiment", "experiment"),
+    ("quickstart", "quickstart"),
+]
 
 
 def _register() -> None:

@@ -14,7 +14,9 @@ def tiny_head(seed: int = 0, **overrides) -> FlowMatchingActionHead:
     return FlowMatchingActionHead(ActionHeadConfig.preset("tiny", **overrides))
 
 
-def make_batch(batch_size: int = 2, seed: int = 1, vl_tokens: int = 6, aux_dims=None, width: int = 64) -> dict:
+def make_batch(
+    batch_size: int = 2, seed: int = 1, vl_tokens: int = 6, aux_dims=None, width: int = 64
+) -> dict:
     g = torch.Generator().manual_seed(seed)
     aux_dims = AUX_DIMS if aux_dims is None else aux_dims
     B = batch_size
@@ -28,7 +30,10 @@ def make_batch(batch_size: int = 2, seed: int = 1, vl_tokens: int = 6, aux_dims=
         "action_mask": mask,
         "vl_embs": torch.randn(B, vl_tokens, width, generator=g),
         "vl_mask": vl_mask,
-        "aux": {name: torch.randn(B, 5 + i * 3, d, generator=g) for i, (name, d) in enumerate(sorted(aux_dims.items()))},
+        "aux": {
+            name: torch.randn(B, 5 + i * 3, d, generator=g)
+            for i, (name, d) in enumerate(sorted(aux_dims.items()))
+        },
     }
 
 
@@ -70,12 +75,19 @@ def documented_n15_keys(
     k[m + "proj_out_2.weight"] = (hidden, inner)
     k[m + "proj_out_2.bias"] = (hidden,)
     h = "action_head."
-    for name, (din, dh, dout) in {"state_encoder": (max_state, hidden, inner), "action_decoder": (hidden, hidden, max_action)}.items():
+    for name, (din, dh, dout) in {
+        "state_encoder": (max_state, hidden, inner),
+        "action_decoder": (hidden, hidden, max_action),
+    }.items():
         k[f"{h}{name}.layer1.W"] = (n_emb, din, dh)
         k[f"{h}{name}.layer1.b"] = (n_emb, dh)
         k[f"{h}{name}.layer2.W"] = (n_emb, dh, dout)
         k[f"{h}{name}.layer2.b"] = (n_emb, dout)
-    for name, (din, dout) in {"W1": (max_action, inner), "W2": (2 * inner, inner), "W3": (inner, inner)}.items():
+    for name, (din, dout) in {
+        "W1": (max_action, inner),
+        "W2": (2 * inner, inner),
+        "W3": (inner, inner),
+    }.items():
         k[f"{h}action_encoder.{name}.W"] = (n_emb, din, dout)
         k[f"{h}action_encoder.{name}.b"] = (n_emb, dout)
     k[h + "future_tokens.weight"] = (future, inner)

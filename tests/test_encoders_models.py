@@ -22,7 +22,9 @@ def frames():
     return torch.randint(0, 256, (B, V, T, 48, 64, 3), generator=g, dtype=torch.uint8)
 
 
-@pytest.mark.parametrize("name,n_view", [("vjepa2-tiny", 4 * 16), ("dinov2-tiny", 16), ("dinov2-reg-tiny", 16)])
+@pytest.mark.parametrize(
+    "name,n_view", [("vjepa2-tiny", 4 * 16), ("dinov2-tiny", 16), ("dinov2-reg-tiny", 16)]
+)
 def test_encode_shape_dtype_determinism(name, n_view, home, frames):
     enc = load_encoder(name, home=home)
     out = enc.encode(frames)

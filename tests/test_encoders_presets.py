@@ -86,7 +86,11 @@ def test_spec_round_trips_through_json(home):
 def test_tiny_spec_from_config_matches_loaded_model(name, home, frames):
     enc = load_encoder(name, home=home)
     spec = spec_from_preset(name)
-    assert (spec.width, spec.num_params, spec.preprocessing) == (enc.width, enc.spec.num_params, enc.spec.preprocessing)
+    assert (spec.width, spec.num_params, spec.preprocessing) == (
+        enc.width,
+        enc.spec.num_params,
+        enc.spec.preprocessing,
+    )
     for t in (8, 3, 1):
         out = enc.encode(frames[:, :, :t])
         assert out.shape == (2, spec.tokens(t, 3), spec.width)

@@ -37,7 +37,9 @@ def test_shape_mask_and_padding(vlm, images):
     # Left padding: False...False True...True, and padding rows are zero.
     assert torch.equal(mask, mask.cummax(dim=1).values) and mask[:, -1].all()
     assert (emb[~mask] == 0).all() and torch.isfinite(emb).all()
-    n_fixed = 3 * (1 + 1 + 16 + 1) + 2 + 3  # per view <image i><img>16 x IMG_CONTEXT</img>; "<|im_start|> user", "<|im_end|> <|im_start|> assistant"
+    n_fixed = (
+        3 * (1 + 1 + 16 + 1) + 2 + 3
+    )  # per view <image i><img>16 x IMG_CONTEXT</img>; "<|im_start|> user", "<|im_end|> <|im_start|> assistant"
     assert mask.sum(1).tolist() == [n_fixed + 5, n_fixed + 9]
 
 
@@ -88,7 +90,10 @@ def test_tokenizer_folder_loads_with_transformers(home):
     folder, _ = resolve_vlm_folder("vlm-tiny", None, home)
     tok = PreTrainedTokenizerFast.from_pretrained(folder / "tokenizer")
     assert tok.padding_side == "left" and tok.pad_token == "[PAD]"
-    assert len(tok(f"<|im_start|>user {IMG_CONTEXT}{IMG_CONTEXT} pick", add_special_tokens=False)["input_ids"]) == 5
+    assert (
+        len(tok(f"<|im_start|>user {IMG_CONTEXT}{IMG_CONTEXT} pick", add_special_tokens=False)["input_ids"])
+        == 5
+    )
 
 
 def test_bad_inputs(vlm, images):
@@ -107,6 +112,11 @@ def test_groot_n15_sizes_from_config_alone():
 
 
 def test_tiny_spec_from_config_matches_loaded(vlm):
+    import json
+
+    from pvi_pipeline.encoders import VLMSpec
+
+    assert VLMSpec.from_dict(json.loads(json.dumps(vlm.spec.to_dict()))) == vlm.spec
     spec = spec_from_preset("vlm-tiny")
     assert (spec.max_tokens, spec.width, spec.num_params) == (vlm.max_tokens, vlm.width, vlm.spec.num_params)
 
@@ -127,3 +137,44 @@ def test_only_the_first_select_layer_layers_are_loaded(vlm, home, tmp_path, imag
     loaded = load_vlm(str(copy))
     assert len(loaded.backbone.language_model.model.layers) == 2
     assert torch.equal(loaded.encode(images, TASKS)[0], vlm.encode(images, TASKS)[0])
+
+
+def test_tiny_vocabulary_covers_the_sim_task_instructions(vlm):
+    sim = pytest.importorskip("pvi_pipeline.sim")
+    if not hasattr(sim, "list_tasks"):
+        pytest.skip("pvi_pipeline.sim has no task registry yet")
+    unk = vlm.tokenizer.convert_tokens_to_ids(UNK)
+    for name in sim.list_tasks():
+        instruction = sim.get_task(name).instruction
+        assert unk not in vlm.tokenize([instruction])[0], f"{name}: {instruction!r} has unknown words"
+
+
+def test_groot_checkpoint_backbone_converts_by_key_name(vlm, home, tmp_path, images):
+    """An N1.5-layout checkpoint (keys `backbone.eagle_model.*`, lm_head only, extra layers and
+    action-head tensors) converts into a folder that reproduces the backbone exactly."""
+    from safetensors.torch import save_file
+
+    from pvi_pipeline.encoders.vlm import VLM_TINY, convert_groot_backbone
+
+    folder, _ = resolve_vlm_folder("vlm-tiny", None, home)
+    state = {f"backbone.eagle_model.{k}": v.clone() for k, v in vlm.backbone.state_dict().items()}
+    embed = state.pop("backbone.eagle_model.language_model.model.embed_tokens.weight")
+    state["backbone.eagle_model.language_model.lm_head.weight"] = embed  # tied, stored once (ref §5.3)
+    layer = "backbone.eagle_model.language_model.model.layers."
+    state.update(
+        {
+            k.replace(layer + "1.", layer + "7."): v.clone()
+            for k, v in state.items()
+            if k.startswith(layer + "1.")
+        }
+    )
+    state["action_head.vlln.weight"] = torch.ones(4)
+    save_file(state, tmp_path / "model.safetensors")
+    config = {**VLM_TINY, "language": {**VLM_TINY["language"], "vocab_size": len(vlm.tokenizer)}}
+    out = convert_groot_backbone(tmp_path, folder / "tokenizer", tmp_path / "vlm", config=config)
+    converted = load_vlm(str(out))
+    assert torch.equal(converted.encode(images, TASKS)[0], vlm.encode(images, TASKS)[0])
+    with pytest.raises(UserError, match="not a GR00T"):
+        convert_groot_backbone(
+            tmp_path / "vlm" / "tokenizer", folder / "tokenizer", tmp_path / "x", config=config
+        )

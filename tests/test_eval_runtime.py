@@ -53,9 +53,21 @@ def test_runtime_replans_every_action_steps_and_is_seeded(runs):
     a = _rollout_actions(policy, seed=EVAL_SEED_BASE + 7)
     assert len(policy.plan_s) == 3  # steps 0, 8, 16 of 20
     assert a.shape == (20, 14) and a.dtype == np.float32 and np.isfinite(a).all()
-    # Unnormalized with the run's action stats: inside the training actions' range (min-max).
+    # The first 8 actions are the first 8 of one sampled chunk, unnormalized with the run's stats.
+    import torch
+
+    from pvi_pipeline.data.stats import unnormalize
+    from pvi_pipeline.sim import get_task, make_env
+
+    env = make_env(helpers.TASK, image_size=helpers.IMAGE_SIZE, render=True)
+    obs = env.reset(EVAL_SEED_BASE + 7)
+    policy.reset(env, get_task(helpers.TASK), EVAL_SEED_BASE + 7)
+    policy.history.append(obs["images"])
+    gen = torch.Generator().manual_seed(EVAL_SEED_BASE + 7)
+    chunk = policy.policy.sample(policy.batch(obs, 0), steps=4, generator=gen)[0].numpy()  # [16, 14]
     stats = json.loads((pvi / "config.json").read_text())["stats"]["action"]
-    assert (a >= np.array(stats["min"]) - 1e-4).all() and (a <= np.array(stats["max"]) + 1e-4).all()
+    np.testing.assert_allclose(a[:8], unnormalize(chunk, stats)[:8], rtol=1e-6, atol=1e-6)
+    env.close()
     # The sampler is seeded by the rollout seed: same seed -> same actions, other seed -> other.
     assert np.array_equal(a, _rollout_actions(policy, seed=EVAL_SEED_BASE + 7))
     assert not np.array_equal(a, _rollout_actions(policy, seed=EVAL_SEED_BASE + 8))

@@ -57,7 +57,9 @@ def test_shapes_padding_and_sequence():
 
 def test_time_distribution_range_and_shape():
     cfg = ActionHeadConfig.preset("tiny")
-    t = fm.sample_time(200_000, alpha=1.5, beta=1.0, noise_s=0.999, generator=torch.Generator().manual_seed(0))
+    t = fm.sample_time(
+        200_000, alpha=1.5, beta=1.0, noise_s=0.999, generator=torch.Generator().manual_seed(0)
+    )
     assert t.min() >= (0.999 - 1) / 0.999 - 1e-7 and t.max() <= 1.0
     assert abs(t.mean().item() - (0.999 - 0.6) / 0.999) < 0.003  # E[u] = alpha / (alpha + beta) = 0.6
     # CDF of t: P(t <= x) = 1 - (s (1 - x))^alpha
@@ -124,7 +126,9 @@ def test_vl_mask_ignored_like_n15_unless_enabled():
     head = tiny_head().eval()
     assert not torch.equal(head.loss(batch, noise=noise, t=t)[0], head.loss(changed, noise=noise, t=t)[0])
     masked = tiny_head(use_vl_mask=True).eval()
-    torch.testing.assert_close(masked.loss(batch, noise=noise, t=t)[0], masked.loss(changed, noise=noise, t=t)[0])
+    torch.testing.assert_close(
+        masked.loss(batch, noise=noise, t=t)[0], masked.loss(changed, noise=noise, t=t)[0]
+    )
 
 
 def test_embodiment_slots_select_weights():

@@ -25,7 +25,10 @@ def test_full_size_n15_keys_load_strictly_on_meta():
 
 def _tiny_sd(prefix: str = "action_head.") -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(0)
-    return {prefix + k[len("action_head.") :]: torch.randn(s, generator=g) for k, s in documented_n15_keys(**TINY_KEY_DIMS).items()}
+    return {
+        prefix + k[len("action_head.") :]: torch.randn(s, generator=g)
+        for k, s in documented_n15_keys(**TINY_KEY_DIMS).items()
+    }
 
 
 def test_reduced_size_real_tensors_load_and_are_used():
@@ -56,9 +59,17 @@ def test_hf_folder_with_config_json(tmp_path):
     tiny = ActionHeadConfig.preset("tiny")
     config = {
         "action_head_cfg": {
-            "hidden_size": 64, "input_embedding_dim": 64, "backbone_embedding_dim": 64, "num_target_vision_tokens": 4,
+            "hidden_size": 64,
+            "input_embedding_dim": 64,
+            "backbone_embedding_dim": 64,
+            "num_target_vision_tokens": 4,
             "max_seq_len": 64,
-            "diffusion_model_cfg": {"num_layers": 4, "num_attention_heads": 4, "attention_head_dim": 16, "dropout": 0.2},
+            "diffusion_model_cfg": {
+                "num_layers": 4,
+                "num_attention_heads": 4,
+                "attention_head_dim": 16,
+                "dropout": 0.2,
+            },
             "vl_self_attention_cfg": {"num_layers": 1, "num_attention_heads": 4, "attention_head_dim": 16},
         }
     }

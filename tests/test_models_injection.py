@@ -12,7 +12,13 @@ from pvi_pipeline.models.dit import DiT
 METHODS = ["none", "pvi", "concat", "controlnet", "referencenet", "controlvla"]
 ZERO_INIT_EQUIVALENT = ["pvi", "controlnet", "controlvla"]
 
-HEAD_ADAPTERS = ("head.state_encoder.", "head.action_encoder.", "head.action_decoder.", "head.position_embedding.", "head.future_tokens.")
+HEAD_ADAPTERS = (
+    "head.state_encoder.",
+    "head.action_encoder.",
+    "head.action_decoder.",
+    "head.position_embedding.",
+    "head.future_tokens.",
+)
 COPY_BLOCKS = ("branch.timestep_encoder.", "branch.transformer_blocks.")
 # The trainable set each method is described with (paper §3.5, §4.1, supplementary A).
 EXPECTED_TRAINABLE = {
@@ -58,7 +64,9 @@ def test_trainable_set_is_exactly_the_described_one(method):
         assert not any(n.startswith("branch.proj_out") for n in expected)
     assert {n for n, _ in policy.trainable_named_parameters()} == expected
     if method == "pvi":
-        assert sum(n.startswith("injectors.") and n.endswith(".weight") for n in expected) == 4  # one per block
+        assert (
+            sum(n.startswith("injectors.") and n.endswith(".weight") for n in expected) == 4
+        )  # one per block
         assert {"aux_projector.proj.vjepa2.weight", "aux_projector.proj.dinov2.weight"} <= expected
 
 
@@ -79,12 +87,16 @@ def test_zero_init_reproduces_base_head_exactly(method):
     policy = make_method(method, tiny_head(), AUX_DIMS).eval()
     batch = make_batch()
     noise, t = _fixed()
-    assert (policy.loss(batch, noise=noise, t=t)[0] - base.loss(batch, noise=noise, t=t)[0]).abs().item() == 0.0
+    assert (
+        policy.loss(batch, noise=noise, t=t)[0] - base.loss(batch, noise=noise, t=t)[0]
+    ).abs().item() == 0.0
     assert (policy.sample(batch, noise=noise) - base.sample(batch, noise=noise)).abs().max().item() == 0.0
     # in train mode the frozen main DiT keeps dropout off and the branch still adds exact zeros
     if method != "controlvla":
         policy.train()
-        assert (policy.loss(batch, noise=noise, t=t)[0] - base.loss(batch, noise=noise, t=t)[0]).abs().item() == 0.0
+        assert (
+            policy.loss(batch, noise=noise, t=t)[0] - base.loss(batch, noise=noise, t=t)[0]
+        ).abs().item() == 0.0
 
 
 @pytest.mark.parametrize("method", ZERO_INIT_EQUIVALENT)
@@ -162,7 +174,9 @@ def test_trainable_state_dict_round_trip(method):
     for k, v in other.trainable_state_dict().items():
         assert torch.equal(v, sd[k]), k
     with pytest.raises(ValueError, match="missing"):
-        other.load_trainable_state_dict({k: v for k, v in sd.items() if not k.startswith("head.state_encoder")})
+        other.load_trainable_state_dict(
+            {k: v for k, v in sd.items() if not k.startswith("head.state_encoder")}
+        )
     assert policy.base_identity() == other.base_identity()
 
 
@@ -178,7 +192,9 @@ def test_gradient_checkpointing_gives_same_gradients():
     batch, (noise, t) = make_batch(), _fixed()
     grads = []
     for ckpt in (False, True):
-        policy = make_method("pvi", tiny_head(), AUX_DIMS, zero_init=False, gradient_checkpointing=ckpt).eval()
+        policy = make_method(
+            "pvi", tiny_head(), AUX_DIMS, zero_init=False, gradient_checkpointing=ckpt
+        ).eval()
         assert all(m.gradient_checkpointing == ckpt for m in policy.modules() if isinstance(m, DiT))
         policy.loss(batch, noise=noise, t=t)[0].backward()
         grads.append({n: p.grad.clone() for n, p in policy.trainable_named_parameters()})
@@ -195,3 +211,22 @@ def test_branch_never_edits_the_base_dit():
     optimizer.step()
     assert all(torch.equal(before[k], v) for k, v in head.model.state_dict().items())
     assert all(p.grad is None for p in head.model.parameters())
+
+
+def test_full_size_pvi_runs_on_meta_with_two_encoders():
+    from pvi_pipeline.models.params import build_on_meta
+
+    policy = build_on_meta("groot-n1.5", "pvi", {"vjepa2": 1408, "dinov2": 1536})
+    m = "meta"
+    batch = {
+        "state": torch.empty(2, 14, device=m),
+        "action": torch.empty(2, 16, 14, device=m),
+        "vl_embs": torch.empty(2, 300, 2048, device=m),
+        "aux": {
+            "vjepa2": torch.empty(2, 6912, 1408, device=m),
+            "dinov2": torch.empty(2, 3 * 729, 1536, device=m),
+        },
+    }
+    loss, _ = policy.loss(batch, noise=torch.empty(2, 16, 32, device=m), t=torch.empty(2, device=m))
+    assert loss.shape == () and loss.is_meta
+    assert policy.sample(batch, noise=torch.empty(2, 16, 32, device=m)).shape == (2, 16, 14)

@@ -61,7 +61,11 @@ class ArrayLoader:
             while self.pos + self.batch_size <= len(order):
                 idx = torch.as_tensor(order[self.pos : self.pos + self.batch_size])
                 self.pos += self.batch_size
-                yield {keys.B_STATE: self.state[idx], keys.B_ACTION: self.action[idx], keys.B_ACTION_MASK: self.mask[idx]}
+                yield {
+                    keys.B_STATE: self.state[idx],
+                    keys.B_ACTION: self.action[idx],
+                    keys.B_ACTION_MASK: self.mask[idx],
+                }
             self.epoch, self.pos = self.epoch + 1, 0
 
     def state_dict(self):
@@ -72,8 +76,17 @@ class ArrayLoader:
 
 
 def _cfg(tmp_path, **kw):
-    base = dict(caches=["unused"], method="base", out=str(tmp_path), steps=30, batch_size=8, lr=3e-3,
-                checkpoint_every=7, log_every=1, warmup_ratio=0.1)
+    base = dict(
+        caches=["unused"],
+        method="base",
+        out=str(tmp_path),
+        steps=30,
+        batch_size=8,
+        lr=3e-3,
+        checkpoint_every=7,
+        log_every=1,
+        warmup_ratio=0.1,
+    )
     return TrainConfig(**(base | kw))
 
 
@@ -82,8 +95,16 @@ def _train(run_dir, stop_after=None, resume=False, signal_at=None):
     policy = SmallPolicy(signal_at)
     loader = ArrayLoader()
     ckpt = last_checkpoint(run_dir / "checkpoints") if resume else None
-    res = train_loop(policy, policy.trainable(), loader, _cfg(run_dir), run_dir, resume_from=ckpt,
-                     stop_after=stop_after, progress=False)
+    res = train_loop(
+        policy,
+        policy.trainable(),
+        loader,
+        _cfg(run_dir),
+        run_dir,
+        resume_from=ckpt,
+        stop_after=stop_after,
+        progress=False,
+    )
     return policy, res
 
 
@@ -109,7 +130,9 @@ def test_resume_reproduces_uninterrupted_run_bit_for_bit(tmp_path):
     resumed_policy, resumed = _train(tmp_path / "split", resume=True)
     assert resumed.step == 30
     assert full.losses[10:] == resumed.losses  # bit-identical loss curve
-    for (n, a), (_, b) in zip(full_policy.state_dict().items(), resumed_policy.state_dict().items(), strict=True):
+    for (n, a), (_, b) in zip(
+        full_policy.state_dict().items(), resumed_policy.state_dict().items(), strict=True
+    ):
         assert torch.equal(a, b), n
     full_curve = [r["loss"] for r in read_metrics(tmp_path / "full")]
     assert [r["loss"] for r in read_metrics(tmp_path / "split")] == full_curve
@@ -124,7 +147,9 @@ def test_sigterm_saves_a_checkpoint_and_resume_matches(tmp_path):
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # handler removed again
     resumed_policy, resumed = _train(tmp_path / "cut", resume=True)
     assert full.losses[12:] == resumed.losses
-    assert all(torch.equal(a, b) for a, b in zip(full_policy.parameters(), resumed_policy.parameters(), strict=True))
+    assert all(
+        torch.equal(a, b) for a, b in zip(full_policy.parameters(), resumed_policy.parameters(), strict=True)
+    )
 
 
 def test_only_trainable_parameters_change(tmp_path):

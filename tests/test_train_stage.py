@@ -35,8 +35,17 @@ def demo_cache(tmp_path_factory) -> Path:
 
 
 def _cfg(cache, out, **kw) -> TrainConfig:
-    base = dict(caches=[str(cache)], method="base", out=str(out), steps=24, batch_size=8, lr=2e-3,
-                checkpoint_every=4, log_every=1, seed=3)
+    base = dict(
+        caches=[str(cache)],
+        method="base",
+        out=str(out),
+        steps=24,
+        batch_size=8,
+        lr=2e-3,
+        checkpoint_every=4,
+        log_every=1,
+        seed=3,
+    )
     return TrainConfig(**(base | kw))
 
 
@@ -46,8 +55,10 @@ def _weights(run_dir: Path) -> dict[str, torch.Tensor]:
 
 def test_base_run_drives_loss_down_and_loads(demo_cache, tmp_path):
     out = tmp_path / "base"
-    res = train(_cfg(demo_cache, out, steps=100, batch_size=16, dropout=0.0, checkpoint_every=100, log_every=10),
-                progress=False)
+    res = train(
+        _cfg(demo_cache, out, steps=100, batch_size=16, dropout=0.0, checkpoint_every=100, log_every=10),
+        progress=False,
+    )
     first, last = np.mean(res.losses[:10]), np.mean(res.losses[-10:])
     print(f"base loss: first 10 steps {first:.3f} -> last 10 steps {last:.3f} ({last / first:.2f}x)")
     assert last < 0.85 * first  # measured 0.74x at 100 steps (flow-matching loss, fresh noise each step)
@@ -67,13 +78,31 @@ def test_base_run_drives_loss_down_and_loads(demo_cache, tmp_path):
 
 
 def test_sigkill_then_resume_equals_uninterrupted_run(demo_cache, tmp_path):
-    ref = tmp_path / "ref"
-    train(_cfg(demo_cache, ref), progress=False)
+    ref, cut = tmp_path / "ref", tmp_path / "cut"
+    common = [
+        "train",
+        "--cache",
+        str(demo_cache),
+        "--method",
+        "base",
+        "--steps",
+        "24",
+        "--batch-size",
+        "8",
+        "--lr",
+        "2e-3",
+        "--checkpoint-every",
+        "4",
+        "--log-every",
+        "1",
+        "--seed",
+        "3",
+    ]
+    full = subprocess.run(entry_cmd(*common, "--out", str(ref)), capture_output=True, text=True)
+    assert full.returncode == 0, full.stderr[-2000:]
 
-    cut = tmp_path / "cut"
     kill_after = random.Random().randint(6, 18)
-    args = ["train", "--cache", str(demo_cache), "--method", "base", "--out", str(cut), "--steps", "24",
-            "--batch-size", "8", "--lr", "2e-3", "--checkpoint-every", "4", "--log-every", "1", "--seed", "3"]
+    args = [*common, "--out", str(cut)]
     proc = subprocess.Popen(entry_cmd(*args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
@@ -83,7 +112,9 @@ def test_sigkill_then_resume_equals_uninterrupted_run(demo_cache, tmp_path):
             break
         time.sleep(0.02)
     proc.wait(timeout=30)
-    assert proc.returncode == -signal.SIGKILL, f"run ended before the kill: {proc.stderr.read().decode()[-2000:]}"
+    assert proc.returncode == -signal.SIGKILL, (
+        f"run ended before the kill: {proc.stderr.read().decode()[-2000:]}"
+    )
     killed_at = last_checkpoint(cut / "checkpoints").step
     assert killed_at < 24
 
@@ -102,8 +133,23 @@ def test_sigkill_then_resume_equals_uninterrupted_run(demo_cache, tmp_path):
 
 def test_sigterm_saves_checkpoint_and_exits_cleanly(demo_cache, tmp_path):
     out = tmp_path / "term"
-    args = ["train", "--cache", str(demo_cache), "--method", "base", "--out", str(out), "--steps", "1000",
-            "--batch-size", "4", "--checkpoint-every", "1000", "--log-every", "1"]
+    args = [
+        "train",
+        "--cache",
+        str(demo_cache),
+        "--method",
+        "base",
+        "--out",
+        str(out),
+        "--steps",
+        "1000",
+        "--batch-size",
+        "4",
+        "--checkpoint-every",
+        "1000",
+        "--log-every",
+        "1",
+    ]
     proc = subprocess.Popen(entry_cmd(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while time.time() < deadline and not read_metrics(out):
@@ -118,14 +164,34 @@ def test_sigterm_saves_checkpoint_and_exits_cleanly(demo_cache, tmp_path):
 
 @pytest.mark.slow
 def test_two_process_data_parallel_matches_one_process(demo_cache, tmp_path):
-    common = ["--cache", str(demo_cache), "--method", "base", "--steps", "6", "--batch-size", "8",
-              "--checkpoint-every", "6", "--log-every", "1", "--dropout", "0"]
-    one = subprocess.run(entry_cmd("train", *common, "--out", str(tmp_path / "one")), capture_output=True, text=True)
+    common = [
+        "--cache",
+        str(demo_cache),
+        "--method",
+        "base",
+        "--steps",
+        "6",
+        "--batch-size",
+        "8",
+        "--checkpoint-every",
+        "6",
+        "--log-every",
+        "1",
+        "--dropout",
+        "0",
+    ]
+    one = subprocess.run(
+        entry_cmd("train", *common, "--out", str(tmp_path / "one")), capture_output=True, text=True
+    )
     assert one.returncode == 0, one.stderr[-2000:]
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
     env = os.environ | {"OMP_NUM_THREADS": "1"}
-    two = subprocess.run(torchrun + [str(entry_cmd()[1]), "train", *common, "--out", str(tmp_path / "two")],
-                         capture_output=True, text=True, env=env)
+    two = subprocess.run(
+        torchrun + [str(entry_cmd()[1]), "train", *common, "--out", str(tmp_path / "two")],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     assert two.returncode == 0, two.stderr[-3000:]
     l1 = [r["loss"] for r in read_metrics(tmp_path / "one")]
     l2 = [r["loss"] for r in read_metrics(tmp_path / "two")]

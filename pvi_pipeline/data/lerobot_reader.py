@@ -55,10 +55,18 @@ class DatasetInfo:
     tasks: dict[int, str]
     views: list[str]
     num_frames: int
-    identity: str
     features: dict = field(default_factory=dict, repr=False)
     locations: dict[int, EpisodeLocation] = field(default_factory=dict, repr=False)
     seeds: dict[int, int] = field(default_factory=dict, repr=False)
+    info: dict = field(default_factory=dict, repr=False)  # meta/info.json as read
+    _identity: str | None = field(default=None, repr=False)
+
+    @property
+    def identity(self) -> str:
+        """Stable content hash (see `_identity`); computed on first use (stats every file once)."""
+        if self._identity is None:
+            self._identity = _identity(self.root, self.info, self.locations)
+        return self._identity
 
     def video_key(self, view: str) -> str:
         return self._view_keys()[view]
@@ -226,10 +234,10 @@ def open_dataset(path: str | Path) -> DatasetInfo:
         tasks=tasks,
         views=[k.removeprefix(IMAGE_PREFIX) for k in video_keys],
         num_frames=sum(loc.length for loc in locs.values()),
-        identity=_identity(root, info, locs),
         features=features,
         locations=locs,
         seeds=seeds,
+        info=info,
     )
 
 

@@ -92,7 +92,9 @@ class LeRobotWriter:
         h, w = schema.image_size
         if h % 2 or w % 2:
             raise UserError(f"{self.root}: image size must be even for yuv420p video, got {h}x{w}")
+        self._lock = self._acquire_lock()
         self._records = self._load_commits()
+        self._remove_uncommitted()
         schema_path = self.root / fmt.WRITER_FILE
         if self._records and not resume:
             raise UserError(
@@ -109,6 +111,35 @@ class LeRobotWriter:
         fmt.write_json_atomic(schema_path, schema.to_dict())
 
     # ---------------------------------------------------------------- committed state
+    def _acquire_lock(self):
+        """One writer per dataset folder: a second process would race for the same episode index."""
+        import fcntl
+
+        path = self.root / fmt.WRITER_FILE.replace(".json", ".lock")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        handle = open(path, "w")  # noqa: SIM115 - held open for the writer's lifetime
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as err:
+            handle.close()
+            raise UserError(f"{self.root}: another LeRobotWriter (process) is writing this dataset") from err
+        return handle
+
+    def _remove_uncommitted(self) -> None:
+        """Delete files of episodes without a commit record (left by a killed run) and temp files,
+        so that LeRobot, which globs data/*/*.parquet, never sees rows missing from the metadata."""
+        n = len(self._records)
+        for pattern in ("data/*/*", "videos/*/*/*"):
+            for path in self.root.glob(pattern):
+                if path.name.startswith(".") and path.name.endswith(".tmp"):
+                    path.unlink()
+                    continue
+                chunk, name = path.parent.name, path.stem
+                if chunk.startswith("chunk-") and name.startswith("file-"):
+                    position = int(chunk[6:]) * fmt.CHUNKS_SIZE + int(name[5:])
+                    if position >= n:
+                        path.unlink()
+
     def _load_commits(self) -> list[dict]:
         commits = sorted((self.root / fmt.COMMITS_DIR).glob("episode_*.json"))
         records = [json.loads(p.read_text()) for p in commits]
@@ -327,6 +358,7 @@ class LeRobotWriter:
 
     def finalize(self) -> Path:
         """Rebuild every metadata file from the commit records; `meta/info.json` is written last."""
+        self._remove_uncommitted()
         if not self._records:
             return self.root
         tasks = self._tasks()
@@ -365,6 +397,13 @@ class LeRobotWriter:
     def __enter__(self) -> LeRobotWriter:
         return self
 
+    def close(self) -> None:
+        """Finalize and release the folder lock."""
+        try:
+            self.finalize()
+        finally:
+            self._lock.close()
+
     def __exit__(self, *exc) -> None:
         # Also on error/KeyboardInterrupt: the committed episodes stay a valid dataset.
-        self.finalize()
+        self.close()

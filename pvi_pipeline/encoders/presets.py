@@ -171,7 +171,9 @@ def quiet_transformers() -> Iterator[None]:
             hf_logging.enable_progress_bar()
 
 
-def materialize(name: str, recipe_hash: str, write: Callable[[Path], None], home: str | Path | None = None) -> Path:
+def materialize(
+    name: str, recipe_hash: str, write: Callable[[Path], None], home: str | Path | None = None
+) -> Path:
     """Folder `<home>/presets/<name>/<recipe_hash>`, created once by `write(tmp_dir)`.
 
     Built in a temporary sibling folder and renamed into place: a reader never sees a partial

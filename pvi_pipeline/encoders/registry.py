@@ -47,7 +47,9 @@ def default_dtype(device: torch.device, tiny: bool) -> torch.dtype:
     return torch.bfloat16 if device.type == "cuda" and not tiny else torch.float32
 
 
-def resolve_folder(name: str, checkpoint: str | Path | None = None, home: str | Path | None = None) -> tuple[Path, str]:
+def resolve_folder(
+    name: str, checkpoint: str | Path | None = None, home: str | Path | None = None
+) -> tuple[Path, str]:
     """(folder holding config.json + weights, preset name or "") for a preset or a local folder."""
     if name in PRESETS:
         preset = PRESETS[name]

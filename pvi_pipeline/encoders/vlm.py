@@ -68,11 +68,11 @@ arm arms hand hands gripper grippers robot wrist camera
 pick place put lift lower raise hold grasp grab release drop move push pull slide rotate turn
 flip fold unfold open close insert remove take give hand transfer pass stack unstack pour wipe
 clean sort align fit attach detach hang lay set bring carry reach touch press
-cube block box peg socket hole slot cup mug bowl plate bottle lid cap container tray basket
+cube block bar button buttons box peg socket hole slot cup mug bowl plate bottle lid cap container tray basket
 drawer door handle cloth towel shirt rope cable ball can tape marker pen battery screw
 red green blue yellow black white orange purple pink brown gray small large big tiny long short
 table surface shelf bin target goal position location area region edge corner
-hold keep until so as when then finally carefully gently quickly slowly together same other
+hold keep level steady upright until so as when then finally carefully gently quickly slowly together same other
 """.split()
 PUNCTUATION = [".", ",", ";", ":", "!", "?", "'", '"', "-", "(", ")"]
 
@@ -198,6 +198,13 @@ class VLMSpec:
         d = asdict(self)
         d["preprocessing"] = self.preprocessing.to_dict()
         return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> VLMSpec:
+        d = dict(d)
+        p = dict(d.pop("preprocessing"))
+        p["mean"], p["std"] = tuple(p["mean"]), tuple(p["std"])
+        return cls(preprocessing=Preprocessing(**p), **d)
 
 
 def _preprocessing(config: dict[str, Any]) -> Preprocessing:
@@ -342,7 +349,9 @@ class VLMEncoder(nn.Module):
         ids, mask = self.tokenize(list(instructions))
         ids, mask = ids.to(self.device), mask.to(self.device)
         hidden = self.backbone(pixels.to(dtype), ids, mask.long())  # [B, S, D]
-        hidden = torch.where(mask.unsqueeze(-1), hidden, torch.zeros((), dtype=hidden.dtype, device=hidden.device))
+        hidden = torch.where(
+            mask.unsqueeze(-1), hidden, torch.zeros((), dtype=hidden.dtype, device=hidden.device)
+        )
         return hidden, mask
 
 
@@ -394,7 +403,9 @@ def write_tiny_vlm(folder: Path) -> None:
 def _folder_config(folder: Path) -> dict[str, Any]:
     config = read_config(folder)
     if config["model_type"] != MODEL_TYPE:
-        raise UserError(f"{folder / 'config.json'}: model_type {config['model_type']!r} is not {MODEL_TYPE!r}")
+        raise UserError(
+            f"{folder / 'config.json'}: model_type {config['model_type']!r} is not {MODEL_TYPE!r}"
+        )
     for sub, key in (("vision_model", "vision"), ("language_model", "language")):
         config[key] = read_config(folder / sub)
     return config
@@ -404,7 +415,9 @@ def resolve_vlm_folder(name: str, checkpoint: str | Path | None, home: str | Pat
     from pvi_pipeline.encoders.presets import Preset
 
     if name == "vlm-tiny":
-        recipe = Preset("vlm-tiny", VLM_TINY, tiny=True, seed=VLM_SEED, extra={"words": TINY_WORDS}).recipe_hash
+        recipe = Preset(
+            "vlm-tiny", VLM_TINY, tiny=True, seed=VLM_SEED, extra={"words": TINY_WORDS}
+        ).recipe_hash
         return materialize(name, recipe, write_tiny_vlm, home), name
     if name == "vlm-groot-n1.5":
         return checkpoint_dir(Preset(name, VLM_GROOT_N15, tiny=False, hf_repo=VLM_HF_REPO), checkpoint), name
@@ -424,7 +437,7 @@ def load_vlm(
     """A frozen VLM in eval mode: "vlm-tiny", "vlm-groot-n1.5" (with checkpoint=) or a local folder
     in the format of the module docstring."""
     from safetensors.torch import load_file
-    from transformers import PreTrainedTokenizerFast, Qwen3Config, Qwen3Model, SiglipVisionModel
+    from transformers import AutoTokenizer, Qwen3Config, Qwen3Model, SiglipVisionModel
 
     folder, preset = resolve_vlm_folder(name, checkpoint, home)
     config = _folder_config(folder)
@@ -433,8 +446,10 @@ def load_vlm(
     dtype = dtype or (torch.bfloat16 if device.type == "cuda" and not tiny else torch.float32)
     select_layer = int(config["select_layer"])
     with quiet_transformers():
-        tokenizer = PreTrainedTokenizerFast.from_pretrained(folder / "tokenizer")
-        vision = SiglipVisionModel.from_pretrained(folder / "vision_model", dtype=dtype)
+        tokenizer = AutoTokenizer.from_pretrained(folder / "tokenizer")
+        vision, vision_info = SiglipVisionModel.from_pretrained(
+            folder / "vision_model", dtype=dtype, output_loading_info=True
+        )
         # Keep the first select_layer decoder layers (the rest of a full LLM is never loaded).
         language_cfg = Qwen3Config.from_pretrained(folder / "language_model")
         if language_cfg.num_hidden_layers < select_layer:
@@ -445,7 +460,12 @@ def load_vlm(
         language_cfg.num_hidden_layers = select_layer
         if language_cfg.layer_types is not None:
             language_cfg.layer_types = language_cfg.layer_types[:select_layer]
-        language = Qwen3Model.from_pretrained(folder / "language_model", config=language_cfg, dtype=dtype)
+        language, language_info = Qwen3Model.from_pretrained(
+            folder / "language_model", config=language_cfg, dtype=dtype, output_loading_info=True
+        )
+    for sub, info in (("vision_model", vision_info), ("language_model", language_info)):
+        if info["missing_keys"]:
+            raise UserError(f"{folder / sub}: weights missing for {sorted(info['missing_keys'])[:5]}")
     img_context_id = tokenizer.convert_tokens_to_ids(IMG_CONTEXT)
     backbone = EagleBackbone(vision, language, img_context_id)
     backbone.mlp1.load_state_dict(load_file(folder / "mlp1.safetensors"))
@@ -494,3 +514,75 @@ def vlm_spec_from_preset(name: str, dtype: str | None = None) -> VLMSpec:
         out_dtype=dtype or ("float32" if tiny else "bfloat16"),
         num_params=sum(p.numel() for p in meta.parameters()),
     )
+
+
+def convert_groot_backbone(
+    checkpoint: str | Path,
+    tokenizer: str | Path,
+    out: str | Path,
+    config: dict[str, Any] | None = None,
+) -> Path:
+    """Write a VLM folder (module docstring format) from a GR00T N1.5 checkpoint's backbone.
+
+    checkpoint: folder with the N1.5 `*.safetensors` (keys `backbone.eagle_model.*`, reference §5.2)
+    tokenizer:  folder with the Eagle 2.5 tokenizer (must know `<IMG_CONTEXT>`)
+    config:     sizes, default the N1.5 ones (`VLM_GROOT_N15`)
+    Tensors are regrouped without building the model: decoder layers past `select_layer` are
+    dropped, and a checkpoint that stores only the tied `lm_head.weight` gets it as
+    `embed_tokens.weight` (reference §5.3). `load_vlm(out)` then checks every key.
+    """
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+    from transformers import AutoTokenizer
+
+    checkpoint, out = Path(checkpoint), Path(out)
+    config = json.loads(json.dumps(config or VLM_GROOT_N15))
+    select_layer = int(config["select_layer"])
+    parts: dict[str, dict[str, torch.Tensor]] = {
+        "vision_model.": {},
+        "language_model.model.": {},
+        "mlp1.": {},
+    }
+    lm_head = None
+    for path in sorted(checkpoint.glob("*.safetensors")):
+        with safe_open(str(path), "pt") as f:
+            for key in f.keys():
+                if not key.startswith("backbone.eagle_model."):
+                    continue
+                name = key.removeprefix("backbone.eagle_model.")
+                if name == "language_model.lm_head.weight":
+                    lm_head = f.get_tensor(key)
+                    continue
+                part = next((p for p in parts if name.startswith(p)), None)
+                if part is None:
+                    raise UserError(f"{path}: tensor {key!r} is not part of the Eagle backbone layout")
+                sub = name.removeprefix(part)
+                if sub.startswith("layers.") and int(sub.split(".")[1]) >= select_layer:
+                    continue  # past select_layer: never runs
+                parts[part][sub] = f.get_tensor(key)
+    if not any(parts.values()):
+        raise UserError(
+            f"{checkpoint}: no 'backbone.eagle_model.*' tensors in *.safetensors; not a GR00T N1.5 checkpoint"
+        )
+    if "embed_tokens.weight" not in parts["language_model.model."] and lm_head is not None:
+        parts["language_model.model."]["embed_tokens.weight"] = lm_head
+    with quiet_transformers():
+        tok = AutoTokenizer.from_pretrained(tokenizer)
+    if IMG_CONTEXT not in tok.get_vocab():
+        raise UserError(f"{tokenizer}: the tokenizer has no {IMG_CONTEXT} token")
+    vision_cfg, language_cfg = _sub_configs(config, select_layer)
+    for part, sub_dir, cfg in (
+        ("vision_model.", "vision_model", vision_cfg),
+        ("language_model.model.", "language_model", language_cfg),
+    ):
+        (out / sub_dir).mkdir(parents=True, exist_ok=True)
+        cfg.save_pretrained(out / sub_dir)
+        tensors = {k: v.contiguous() for k, v in parts[part].items()}
+        save_file(tensors, out / sub_dir / "model.safetensors", metadata={"format": "pt"})
+    save_file({k: v.contiguous() for k, v in parts["mlp1."].items()}, out / "mlp1.safetensors")
+    with quiet_transformers():
+        tok.save_pretrained(out / "tokenizer")
+    config["language"]["num_hidden_layers"] = select_layer
+    top = {k: v for k, v in config.items() if k not in ("vision", "language")}
+    (out / "config.json").write_text(json.dumps(top, indent=2, sort_keys=True))
+    return out

@@ -96,8 +96,9 @@ def success_table(evals: list[EvalSummary], baseline: str) -> str:
                 continue
             lo, hi = r.ci95
             mark = f" {UNSEEN_MARK}" if not r.in_training_tasks else ""
-            best = max((x.tasks[task].pc for x in evals if task in x.tasks), default=float("nan"))
-            value = f"**{r.pc:.1f}**" if len(evals) > 1 and r.pc == best else f"{r.pc:.1f}"
+            rates = [x.tasks[task].pc for x in evals if task in x.tasks]
+            # Bold the best (ties included, as the paper does) unless every method ties.
+            value = f"**{r.pc:.1f}**" if r.pc == max(rates) and min(rates) < max(rates) else f"{r.pc:.1f}"
             cells.append(f"{value} [{lo:.0f}–{hi:.0f}] ({r.successes}/{r.n}){mark}")
         lines.append(f"| `{task}` | " + " | ".join(cells) + " |")
     lines.append("| **Average success** | " + " | ".join(_fmt_pc(e.average) for e in evals) + " |")

@@ -24,6 +24,7 @@ class RolloutResult:
     steps: int
     time_s: float
     frames: np.ndarray | None = None
+    aborted: bool = False  # the policy produced a non-finite action: the rollout failed there
 
 
 def side_by_side(images: dict[str, np.ndarray]) -> np.ndarray:
@@ -45,16 +46,20 @@ def run_rollout(env, policy, task, seed: int, max_steps: int, record: bool = Fal
     """Reset `env` with `seed`, step `policy` until the task succeeds or `max_steps` steps ran.
 
     Stops at the first step where `env.success()` holds (LeRobot's `terminated`); success is
-    the strict end-state check at that point.
+    the strict end-state check at that point. A non-finite action (a diverged policy) ends the
+    rollout as a failure with `aborted=True` instead of failing the whole eval.
     """
     start = time.perf_counter()
     obs = env.reset(seed)
     policy.reset(env, task, seed)
     frames = [side_by_side(obs["images"])] if record else None
-    success = False
+    success = aborted = False
     steps = 0
     while steps < max_steps:
         action = np.asarray(policy.act(obs), dtype=np.float32)
+        if not np.all(np.isfinite(action)):
+            aborted = True
+            break
         obs = env.step(action)
         steps += 1
         if record:
@@ -67,4 +72,5 @@ def run_rollout(env, policy, task, seed: int, max_steps: int, record: bool = Fal
         steps=steps,
         time_s=time.perf_counter() - start,
         frames=np.stack(frames) if record else None,
+        aborted=aborted,
     )

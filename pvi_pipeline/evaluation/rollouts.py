@@ -37,6 +37,7 @@ class RolloutRecord:
     in_training_tasks: bool  # False: the run never trained on this task ("unseen")
     policy: str  # run dir name or sanity policy name
     video: str = ""  # path relative to the eval dir, "" when not recorded
+    aborted: bool = False  # stopped early on a non-finite policy action (counted as a failure)
 
 
 SCHEMA = pa.schema(
@@ -50,6 +51,7 @@ SCHEMA = pa.schema(
         ("in_training_tasks", pa.bool_()),
         ("policy", pa.string()),
         ("video", pa.string()),
+        ("aborted", pa.bool_()),
     ]
 )
 

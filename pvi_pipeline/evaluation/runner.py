@@ -155,6 +155,7 @@ def execute_unit(cfg_json: str, facts_json: str, unit: RolloutUnit) -> rollouts_
         in_training_tasks=facts["in_training_tasks"][unit.task],
         policy=facts["label"],
         video=video,
+        aborted=result.aborted,
     )
     rollouts_io.write_part(cfg.out, record)
     return record

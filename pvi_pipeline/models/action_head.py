@@ -85,7 +85,9 @@ class FlowMatchingActionHead(nn.Module):
         """action [B, H, A] -> [B, H, max_action_dim] (zero-padded)."""
         _check_width("action", action, self.cfg.action_dim, ndim=3)
         if action.shape[1] != self.cfg.action_horizon:
-            raise ValueError(f"batch['action'] horizon is {action.shape[1]}, expected {self.cfg.action_horizon}")
+            raise ValueError(
+                f"batch['action'] horizon is {action.shape[1]}, expected {self.cfg.action_horizon}"
+            )
         return F.pad(action, (0, self.cfg.max_action_dim - action.shape[-1]))
 
     def loss_mask(self, action: Tensor, step_mask: Tensor | None) -> Tensor:
@@ -107,7 +109,9 @@ class FlowMatchingActionHead(nn.Module):
             return torch.full((batch_size,), self.cfg.default_embodiment_id, dtype=torch.long, device=device)
         ids = torch.as_tensor(ids, device=device).long().reshape(batch_size)
         if ids.min() < 0 or ids.max() >= self.cfg.max_num_embodiments:
-            raise ValueError(f"batch['embodiment_id'] must lie in [0, {self.cfg.max_num_embodiments}), got {ids.tolist()}")
+            raise ValueError(
+                f"batch['embodiment_id'] must lie in [0, {self.cfg.max_num_embodiments}), got {ids.tolist()}"
+            )
         return ids
 
     def vl_stack_frozen(self) -> bool:
@@ -193,6 +197,8 @@ class FlowMatchingActionHead(nn.Module):
         tau = fm.time_bucket(t, cfg.num_timestep_buckets)
         pred = velocity(x_t, tau)
         loss = fm.masked_mse(pred, target, ctx.loss_mask)
+        if loss.is_meta:  # shape checks on the meta device: no values to report
+            return loss, {}
         return loss, {"loss": float(loss.detach()), "t_mean": float(t.mean())}
 
     @torch.no_grad()
@@ -210,9 +216,15 @@ class FlowMatchingActionHead(nn.Module):
         steps = steps or cfg.num_inference_timesteps
         shape = (ctx.batch_size, cfg.action_horizon, cfg.max_action_dim)
         device, dtype = ctx.state_tokens.device, ctx.state_tokens.dtype
-        x = noise.to(device, dtype) if noise is not None else torch.randn(shape, generator=generator, device=device, dtype=dtype)
+        x = (
+            noise.to(device, dtype)
+            if noise is not None
+            else torch.randn(shape, generator=generator, device=device, dtype=dtype)
+        )
         for k in range(steps):
-            tau = torch.full((ctx.batch_size,), int(k / steps * cfg.num_timestep_buckets), dtype=torch.long, device=device)
+            tau = torch.full(
+                (ctx.batch_size,), int(k / steps * cfg.num_timestep_buckets), dtype=torch.long, device=device
+            )
             x = x + velocity(x, tau).to(dtype) / steps
         return x[..., : cfg.action_dim]
 
@@ -228,4 +240,6 @@ class FlowMatchingActionHead(nn.Module):
 
 def _check_width(name: str, x: Tensor, expected: int, ndim: int) -> None:
     if x.ndim != ndim or x.shape[-1] != expected:
-        raise ValueError(f"batch[{name!r}] has shape {tuple(x.shape)}; expected {ndim} dims with last dim {expected}")
+        raise ValueError(
+            f"batch[{name!r}] has shape {tuple(x.shape)}; expected {ndim} dims with last dim {expected}"
+        )

@@ -34,7 +34,9 @@ def action_head_state_dict(state_dict: Mapping[str, Tensor]) -> dict[str, Tensor
                 out[key[len(prefix) :]] = value
                 break
     if not out:  # already stripped: a bare action-head state_dict
-        out = {k: v for k, v in state_dict.items() if not k.startswith(("backbone.", "_groot_model.backbone."))}
+        out = {
+            k: v for k, v in state_dict.items() if not k.startswith(("backbone.", "_groot_model.backbone."))
+        }
     return out
 
 
@@ -65,7 +67,9 @@ def read_checkpoint(path: str | Path) -> tuple[dict[str, Tensor], dict | None]:
     return torch.load(path, map_location="cpu", weights_only=True), config
 
 
-def load_action_head_weights(head: nn.Module, state_dict: Mapping[str, Tensor], *, source: str = "state_dict") -> None:
+def load_action_head_weights(
+    head: nn.Module, state_dict: Mapping[str, Tensor], *, source: str = "state_dict"
+) -> None:
     """Strict, shape-checked copy into `head` (assign when the head lives on the meta device)."""
     expected = head.state_dict()
     missing = sorted(set(expected) - set(state_dict))

@@ -82,7 +82,9 @@ class FeedForward(nn.Module):
     def __init__(self, dim: int, mult: int, dropout: float):
         super().__init__()
         inner = dim * mult
-        self.net = nn.ModuleList([GELU(dim, inner), nn.Dropout(dropout), nn.Linear(inner, dim), nn.Dropout(dropout)])
+        self.net = nn.ModuleList(
+            [GELU(dim, inner), nn.Dropout(dropout), nn.Linear(inner, dim), nn.Dropout(dropout)]
+        )
 
     def forward(self, x: Tensor) -> Tensor:
         for layer in self.net:
@@ -110,7 +112,16 @@ class BasicTransformerBlock(nn.Module):
     on temb and norm3 has no affine params; without it (VL stack) both are affine LayerNorms.
     """
 
-    def __init__(self, dim: int, heads: int, dim_head: int, dropout: float, context_dim: int | None, ada_norm: bool, ff_mult: int = 4):
+    def __init__(
+        self,
+        dim: int,
+        heads: int,
+        dim_head: int,
+        dropout: float,
+        context_dim: int | None,
+        ada_norm: bool,
+        ff_mult: int = 4,
+    ):
         super().__init__()
         self.ada_norm = ada_norm
         self.norm1 = AdaLayerNorm(dim) if ada_norm else nn.LayerNorm(dim, eps=1e-5)
@@ -135,7 +146,9 @@ class BasicTransformerBlock(nn.Module):
 def timestep_sinusoid(timesteps: Tensor, channels: int = 256) -> Tensor:
     """diffusers Timesteps(channels, flip_sin_to_cos=True, downscale_freq_shift=1): [cos, sin]."""
     half = channels // 2
-    exponent = -math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=timesteps.device) / (half - 1)
+    exponent = (
+        -math.log(10000.0) * torch.arange(half, dtype=torch.float32, device=timesteps.device) / (half - 1)
+    )
     args = timesteps.float()[:, None] * exponent.exp()[None]  # (B, half)
     return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
 
@@ -271,7 +284,15 @@ class SelfAttentionTransformer(nn.Module):
         dim = cfg.vl_num_attention_heads * cfg.vl_attention_head_dim
         self.transformer_blocks = nn.ModuleList(
             [
-                BasicTransformerBlock(dim, cfg.vl_num_attention_heads, cfg.vl_attention_head_dim, cfg.vl_dropout, None, ada_norm=False, ff_mult=cfg.ff_mult)
+                BasicTransformerBlock(
+                    dim,
+                    cfg.vl_num_attention_heads,
+                    cfg.vl_attention_head_dim,
+                    cfg.vl_dropout,
+                    None,
+                    ada_norm=False,
+                    ff_mult=cfg.ff_mult,
+                )
                 for _ in range(cfg.vl_num_layers)
             ]
         )

@@ -30,18 +30,87 @@ ROWS = ("VLM", "Main DiT", "Others", "Aux encoder", "Plug-in branch")
 
 # Supplementary Tables (billions, trainable | total; ratio in %), keyed (method, aux).
 PAPER_TABLES: dict[tuple[str, str], dict[str, Any]] = {
-    ("none", "vjepa2"): {"VLM": (0.000, 1.655), "Main DiT": (0.550, 0.550), "Others": (0.518, 0.518), "Aux encoder": (0.000, 0.000), "Plug-in branch": (0.000, 0.000), "Total model": (1.069, 2.724), "ratio": 39.23},
-    ("pvi", "vjepa2"): {"VLM": (0.000, 1.655), "Main DiT": (0.000, 0.550), "Others": (0.317, 0.518), "Aux encoder": (0.000, 1.012), "Plug-in branch": (0.585, 0.591), "Total model": (0.902, 4.327), "ratio": 20.84},
-    ("concat", "vjepa2"): {"VLM": (0.000, 1.655), "Main DiT": (0.550, 0.550), "Others": (0.518, 0.518), "Aux encoder": (0.000, 1.012), "Plug-in branch": (0.003, 0.003), "Total model": (1.072, 3.739), "ratio": 28.66},
-    ("controlvla", "vjepa2"): {"VLM": (0.000, 1.655), "Main DiT": (0.550, 0.550), "Others": (0.518, 0.518), "Aux encoder": (0.000, 1.012), "Plug-in branch": (0.062, 0.062), "Total model": (1.130, 3.798), "ratio": 29.76},
-    ("controlnet", "vjepa2"): {"VLM": (0.000, 1.655), "Main DiT": (0.000, 0.550), "Others": (0.317, 0.518), "Aux encoder": (0.000, 1.012), "Plug-in branch": (0.586, 0.593), "Total model": (0.903, 4.329), "ratio": 20.87},
-    ("referencenet", "vjepa2"): {"VLM": (0.000, 1.655), "Main DiT": (0.550, 0.550), "Others": (0.317, 0.518), "Aux encoder": (0.000, 1.012), "Plug-in branch": (0.571, 0.578), "Total model": (1.439, 4.314), "ratio": 33.35},
-    ("pvi", "dinov2"): {"VLM": (0.000, 1.655), "Main DiT": (0.000, 0.550), "Others": (0.317, 0.518), "Aux encoder": (0.000, 1.136), "Plug-in branch": (0.585, 0.591), "Total model": (0.902, 4.452), "ratio": 20.26},
-    ("pvi", "both"): {"VLM": (0.000, 1.655), "Main DiT": (0.000, 0.550), "Others": (0.317, 0.518), "Aux encoder": (0.000, 2.149), "Plug-in branch": (0.588, 0.594), "Total model": (0.905, 5.467), "ratio": 16.55},
+    ("none", "vjepa2"): {
+        "VLM": (0.000, 1.655),
+        "Main DiT": (0.550, 0.550),
+        "Others": (0.518, 0.518),
+        "Aux encoder": (0.000, 0.000),
+        "Plug-in branch": (0.000, 0.000),
+        "Total model": (1.069, 2.724),
+        "ratio": 39.23,
+    },
+    ("pvi", "vjepa2"): {
+        "VLM": (0.000, 1.655),
+        "Main DiT": (0.000, 0.550),
+        "Others": (0.317, 0.518),
+        "Aux encoder": (0.000, 1.012),
+        "Plug-in branch": (0.585, 0.591),
+        "Total model": (0.902, 4.327),
+        "ratio": 20.84,
+    },
+    ("concat", "vjepa2"): {
+        "VLM": (0.000, 1.655),
+        "Main DiT": (0.550, 0.550),
+        "Others": (0.518, 0.518),
+        "Aux encoder": (0.000, 1.012),
+        "Plug-in branch": (0.003, 0.003),
+        "Total model": (1.072, 3.739),
+        "ratio": 28.66,
+    },
+    ("controlvla", "vjepa2"): {
+        "VLM": (0.000, 1.655),
+        "Main DiT": (0.550, 0.550),
+        "Others": (0.518, 0.518),
+        "Aux encoder": (0.000, 1.012),
+        "Plug-in branch": (0.062, 0.062),
+        "Total model": (1.130, 3.798),
+        "ratio": 29.76,
+    },
+    ("controlnet", "vjepa2"): {
+        "VLM": (0.000, 1.655),
+        "Main DiT": (0.000, 0.550),
+        "Others": (0.317, 0.518),
+        "Aux encoder": (0.000, 1.012),
+        "Plug-in branch": (0.586, 0.593),
+        "Total model": (0.903, 4.329),
+        "ratio": 20.87,
+    },
+    ("referencenet", "vjepa2"): {
+        "VLM": (0.000, 1.655),
+        "Main DiT": (0.550, 0.550),
+        "Others": (0.317, 0.518),
+        "Aux encoder": (0.000, 1.012),
+        "Plug-in branch": (0.571, 0.578),
+        "Total model": (1.439, 4.314),
+        "ratio": 33.35,
+    },
+    ("pvi", "dinov2"): {
+        "VLM": (0.000, 1.655),
+        "Main DiT": (0.000, 0.550),
+        "Others": (0.317, 0.518),
+        "Aux encoder": (0.000, 1.136),
+        "Plug-in branch": (0.585, 0.591),
+        "Total model": (0.902, 4.452),
+        "ratio": 20.26,
+    },
+    ("pvi", "both"): {
+        "VLM": (0.000, 1.655),
+        "Main DiT": (0.000, 0.550),
+        "Others": (0.317, 0.518),
+        "Aux encoder": (0.000, 2.149),
+        "Plug-in branch": (0.588, 0.594),
+        "Total model": (0.905, 5.467),
+        "ratio": 16.55,
+    },
 }
 
 
-def build_on_meta(cfg: ActionHeadConfig | str, method: str = "none", aux_dims: Mapping[str, int] | None = None, **method_kwargs: Any) -> nn.Module:
+def build_on_meta(
+    cfg: ActionHeadConfig | str,
+    method: str = "none",
+    aux_dims: Mapping[str, int] | None = None,
+    **method_kwargs: Any,
+) -> nn.Module:
     """A policy with no storage (meta device): shapes and trainable flags only."""
     from pvi_pipeline.models.injection import make_method
 
@@ -86,7 +155,9 @@ def param_breakdown(
     rows = {row: {"trainable": 0, "total": 0} for row in ROWS}
     rows["VLM"]["total"] = int(vlm_params)
     if uses_aux:
-        rows["Aux encoder"]["total"] = int(aux_params if isinstance(aux_params, int) else sum(aux_params.values()))
+        rows["Aux encoder"]["total"] = int(
+            aux_params if isinstance(aux_params, int) else sum(aux_params.values())
+        )
     for name, p in named:
         row = rows[_row_of(name)]
         row["total"] += p.numel()
@@ -112,5 +183,8 @@ def format_breakdowns(columns: Mapping[str, Mapping[str, Any]]) -> str:
             r = bd["total"] if row == "Total model" else bd["rows"][row]
             cells.append(f"{r['trainable'] / 1e9:.3f} | {r['total'] / 1e9:.3f}".center(width + 2))
         lines.append(row.ljust(16) + "".join(cells))
-    lines.append("Trainable ratio".ljust(16) + "".join(f"{100 * bd['trainable_ratio']:.2f}%".center(width + 2) for bd in columns.values()))
+    lines.append(
+        "Trainable ratio".ljust(16)
+        + "".join(f"{100 * bd['trainable_ratio']:.2f}%".center(width + 2) for bd in columns.values())
+    )
     return "\n".join(lines)

@@ -34,14 +34,18 @@ class TrainConfig(_Strict):
     """Everything `pvi-pipeline train` needs; written to `runs/NAME/config.json` under `train`."""
 
     caches: list[str] = Field(min_length=1, description="Feature-cache stores to train from (extract --out).")
-    method: Method = Field(description="base (head from scratch), none (baseline fine-tune) or an injection method.")
+    method: Method = Field(
+        description="base (head from scratch), none (baseline fine-tune) or an injection method."
+    )
     out: str = Field(description="Run directory to create (or resume).")
     preset: Literal["tiny", "groot-n1.5"] = Field("tiny", description="Action-head size preset.")
     init: str | None = Field(
-        None, description="Base to fine-tune: a base run dir, one of its checkpoints, or an N1.5 action-head .safetensors."
+        None,
+        description="Base to fine-tune: a base run dir, one of its checkpoints, or an N1.5 action-head .safetensors.",
     )
     aux: list[str] = Field(
-        default_factory=list, description="Cached encoder(s) fed to the injection method; empty = all in the cache."
+        default_factory=list,
+        description="Cached encoder(s) fed to the injection method; empty = all in the cache.",
     )
     steps: int = Field(20_000, ge=1, description="Optimizer steps (paper: 20k for standard tasks).")
     batch_size: int = Field(32, ge=1, description="Global batch size, split evenly over data-parallel ranks.")
@@ -50,7 +54,9 @@ class TrainConfig(_Strict):
     warmup_ratio: float = Field(0.05, ge=0, lt=1, description="Share of steps with linear LR warmup.")
     betas: tuple[float, float] = Field((0.95, 0.999), description="AdamW betas (GR00T fine-tune).")
     eps: float = Field(1e-8, gt=0, description="AdamW epsilon (HF TrainingArguments default).")
-    max_grad_norm: float = Field(1.0, gt=0, description="Gradient clipping norm (HF TrainingArguments default).")
+    max_grad_norm: float = Field(
+        1.0, gt=0, description="Gradient clipping norm (HF TrainingArguments default)."
+    )
     checkpoint_every: int = Field(1000, ge=1, description="Save a checkpoint every N steps (and at the end).")
     log_every: int = Field(10, ge=1, description="Write a metrics.jsonl line every N steps.")
     seed: int = Field(42, description="Seed for init, data order, noise and dropout.")
@@ -71,7 +77,9 @@ class TrainConfig(_Strict):
         if self.method != "base" and self.init is None:
             raise ValueError(f"method '{self.method}' fine-tunes a base: pass --init RUN_OR_CHECKPOINT")
         if self.method not in AUX_METHODS and self.aux:
-            raise ValueError(f"method '{self.method}' takes no auxiliary features: drop --aux {' '.join(self.aux)}")
+            raise ValueError(
+                f"method '{self.method}' takes no auxiliary features: drop --aux {' '.join(self.aux)}"
+            )
         if self.task_weights is not None and len(self.task_weights) != len(self.caches):
             raise ValueError(
                 f"--task-weights has {len(self.task_weights)} values for {len(self.caches)} caches: give one per --cache"

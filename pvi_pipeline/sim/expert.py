@@ -132,6 +132,7 @@ class ScriptedExpert:
             self._start_episode()
         # Target for the pose the sim should reach at the end of this step.
         t = self.env.t + 1
+        self.env.task.refine_plan(self.env.data, self.plan, t)
         targets, grip = {}, {}
         for arm in ARMS:
             xyz, quat, gripper = interpolate(self.plan.arm(arm), t)

@@ -34,11 +34,25 @@ def encoder_params(name: str) -> tuple[int, int]:
 
     with torch.device("meta"):
         if name == "vjepa2-vitg-384":  # facebook/vjepa2-vitg-fpc64-384
-            cfg = VJEPA2Config(hidden_size=1408, num_hidden_layers=40, num_attention_heads=22, mlp_ratio=48 / 11, crop_size=384)
+            cfg = VJEPA2Config(
+                hidden_size=1408,
+                num_hidden_layers=40,
+                num_attention_heads=22,
+                mlp_ratio=48 / 11,
+                crop_size=384,
+            )
             model = VJEPA2Model(cfg)
             count = sum(p.numel() for n, p in model.named_parameters() if n.startswith("encoder."))
         elif name == "dinov2-giant":  # facebook/dinov2-giant
-            cfg = Dinov2Config(hidden_size=1536, num_hidden_layers=40, num_attention_heads=24, mlp_ratio=4, use_swiglu_ffn=True, image_size=518, patch_size=14)
+            cfg = Dinov2Config(
+                hidden_size=1536,
+                num_hidden_layers=40,
+                num_attention_heads=24,
+                mlp_ratio=4,
+                use_swiglu_ffn=True,
+                image_size=518,
+                patch_size=14,
+            )
             count = sum(p.numel() for p in Dinov2Model(cfg).parameters())
         else:
             raise ValueError(f"unknown encoder {name!r}; known: vjepa2-vitg-384, dinov2-giant")
@@ -53,11 +67,25 @@ def vlm_params() -> int:
 
     with torch.device("meta"):
         vision = SiglipVisionModel(
-            SiglipVisionConfig(hidden_size=1152, num_hidden_layers=27, num_attention_heads=16, intermediate_size=4304, patch_size=14, image_size=224, vision_use_head=True)
+            SiglipVisionConfig(
+                hidden_size=1152,
+                num_hidden_layers=27,
+                num_attention_heads=16,
+                intermediate_size=4304,
+                patch_size=14,
+                image_size=224,
+                vision_use_head=True,
+            )
         )
         qwen_cfg = Qwen3Config(
-            vocab_size=151680, hidden_size=2048, intermediate_size=6144, num_hidden_layers=12, num_attention_heads=16,
-            num_key_value_heads=8, head_dim=128, tie_word_embeddings=True,
+            vocab_size=151680,
+            hidden_size=2048,
+            intermediate_size=6144,
+            num_hidden_layers=12,
+            num_attention_heads=16,
+            num_key_value_heads=8,
+            head_dim=128,
+            tie_word_embeddings=True,
         )
         llm = Qwen3Model(qwen_cfg)
         mlp1 = torch.nn.Linear(1152, 2048)
@@ -65,7 +93,9 @@ def vlm_params() -> int:
     return sum(p.numel() for m in (vision, llm, mlp1) for p in m.parameters()) + lm_head
 
 
-def breakdown(preset: str = "groot-n1.5", method: str = "pvi", aux: str = "vjepa2-vitg-384", **method_kwargs: Any) -> dict[str, Any]:
+def breakdown(
+    preset: str = "groot-n1.5", method: str = "pvi", aux: str = "vjepa2-vitg-384", **method_kwargs: Any
+) -> dict[str, Any]:
     """param_breakdown of `method` on `preset` with the `aux` encoder choice, frozen rows included."""
     from pvi_pipeline.errors import UserError
     from pvi_pipeline.models.params import param_breakdown
@@ -88,7 +118,9 @@ def breakdown(preset: str = "groot-n1.5", method: str = "pvi", aux: str = "vjepa
 
 def command(
     preset: str = typer.Option("groot-n1.5", help="Action-head preset: groot-n1.5 or tiny."),
-    method: str = typer.Option("pvi", help="Injection method: none, pvi, concat, controlnet, referencenet, controlvla."),
+    method: str = typer.Option(
+        "pvi", help="Injection method: none, pvi, concat, controlnet, referencenet, controlvla."
+    ),
     aux: str = typer.Option("vjepa2-vitg-384", help="Aux encoder(s): vjepa2-vitg-384, dinov2-giant or both."),
     all_: bool = typer.Option(False, "--all", help="Print every method x encoder side by side."),
 ) -> None:

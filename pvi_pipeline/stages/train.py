@@ -18,14 +18,17 @@ import typer
 
 
 def command(
-    cache: list[Path] = typer.Option(..., "--cache", help="Feature cache store (repeat for a multi-task mixture)."),
+    cache: list[Path] = typer.Option(
+        ..., "--cache", help="Feature cache store (repeat for a multi-task mixture)."
+    ),
     method: str = typer.Option(
         ..., help="base | none | pvi | concat | controlnet | referencenet | controlvla."
     ),
     out: Path = typer.Option(..., help="Run directory to write (runs/NAME)."),
     preset: str = typer.Option("tiny", help="Action-head size: tiny (CPU) or groot-n1.5 (paper)."),
     init: str = typer.Option(
-        None, help="Base to fine-tune: a base run dir, one of its checkpoints, or an N1.5 action-head .safetensors."
+        None,
+        help="Base to fine-tune: a base run dir, one of its checkpoints, or an N1.5 action-head .safetensors.",
     ),
     aux: list[str] = typer.Option(
         None, "--aux", help="Cached encoder feature for the injection method (repeatable; default all)."
@@ -39,11 +42,17 @@ def command(
     task_weights: list[float] = typer.Option(
         None, "--task-weights", help="Sampling weight per --cache, in the same order (repeatable)."
     ),
-    no_zero_init: bool = typer.Option(False, "--no-zero-init", help="Ablation: random-init projector/injectors."),
-    freeze_projector: bool = typer.Option(False, "--freeze-projector", help="Ablation: freeze the aux projector."),
+    no_zero_init: bool = typer.Option(
+        False, "--no-zero-init", help="Ablation: random-init projector/injectors."
+    ),
+    freeze_projector: bool = typer.Option(
+        False, "--freeze-projector", help="Ablation: freeze the aux projector."
+    ),
     dropout: float = typer.Option(None, help="Override the preset's dropout (N1.5: 0.2)."),
     device: str = typer.Option(None, help="cpu | cuda (default: cuda if available)."),
-    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from its last checkpoint."),
+    resume: bool = typer.Option(
+        False, "--resume", help="Continue the run in --out from its last checkpoint."
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="Delete --out and start again."),
 ) -> None:
     """Train from the feature cache; checkpoints are atomic and --resume is exact."""

@@ -47,14 +47,18 @@ def make_head(head_cfg: dict, device: torch.device | str = "cpu") -> torch.nn.Mo
     return FlowMatchingActionHead(head_config_from_dict(head_cfg)).to(device)
 
 
-def make_policy(method: str, head: torch.nn.Module, aux_dims: dict[str, int], zero_init: bool, freeze_projector: bool):
+def make_policy(
+    method: str, head: torch.nn.Module, aux_dims: dict[str, int], zero_init: bool, freeze_projector: bool
+):
     """(policy, trainable named parameters). `base`: the head itself with every parameter trainable."""
     if method == "base":
         head.requires_grad_(True)
         return head, list(head.named_parameters())
     from pvi_pipeline.models import make_method
 
-    policy = make_method(method, head, aux_dims=aux_dims, zero_init=zero_init, freeze_projector=freeze_projector)
+    policy = make_method(
+        method, head, aux_dims=aux_dims, zero_init=zero_init, freeze_projector=freeze_projector
+    )
     trainable = policy.trainable_named_parameters()
     trainable = list(trainable.items()) if isinstance(trainable, dict) else list(trainable)
     return policy, trainable

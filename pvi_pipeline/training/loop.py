@@ -183,7 +183,9 @@ def train_loop(
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(
-                    loss=f"{step_loss:.4f}", lr=f"{lr:.2e}", wait=f"{100 * wait_total / max(time_total, 1e-9):.1f}%"
+                    loss=f"{step_loss:.4f}",
+                    lr=f"{lr:.2e}",
+                    wait=f"{100 * wait_total / max(time_total, 1e-9):.1f}%",
                 )
 
             preempted = distributed.any_rank(flag.requested, dist_info)
@@ -284,14 +286,18 @@ def _training_state(step, optimizer, scheduler, loader, cfg: TrainConfig, info: 
     }
 
 
-def _restore(ckpt: Checkpoint, trainable, optimizer, scheduler, loader, info: DistInfo, device) -> tuple[int, float]:
+def _restore(
+    ckpt: Checkpoint, trainable, optimizer, scheduler, loader, info: DistInfo, device
+) -> tuple[int, float]:
     from pvi_pipeline.errors import UserError
 
     weights = ckpt.load_weights("cpu")
     names = {n for n, _ in trainable}
     missing = sorted(names - set(weights))
     if missing:
-        raise UserError(f"{ckpt.model_file}: checkpoint lacks trainable tensors {missing[:5]} ({len(missing)} in all)")
+        raise UserError(
+            f"{ckpt.model_file}: checkpoint lacks trainable tensors {missing[:5]} ({len(missing)} in all)"
+        )
     with torch.no_grad():
         for n, p in trainable:
             if weights[n].shape != p.shape:

@@ -1,16 +1,16 @@
 """Run directories and `load_run`: a trained policy back from `runs/NAME/`, ready for evaluation.
 
-    runs/NAME/
-      config.json                       RunRecord: resolved TrainConfig, head config, base reference,
-                                        cache fingerprints, VLM / encoder / window specs, stats
-      checkpoints/<step>/model.safetensors   trainable weights (base: the whole head); metadata
-                                        names the method, step and the base identity they apply to
-      checkpoints/<step>/training_state.pt   optimizer, scheduler, RNG states, loader position
-      checkpoints/last                  the newest complete checkpoint's folder name
-      metrics.jsonl, loss.png, tb/      feedback (tb/ only when tensorboard is installed)
+runs/NAME/
+  config.json                       RunRecord: resolved TrainConfig, head config, base reference,
+                                    cache fingerprints, VLM / encoder / window specs, stats
+  checkpoints/<step>/model.safetensors   trainable weights (base: the whole head); metadata
+                                    names the method, step and the base identity they apply to
+  checkpoints/<step>/training_state.pt   optimizer, scheduler, RNG states, loader position
+  checkpoints/last                  the newest complete checkpoint's folder name
+  metrics.jsonl, loss.png, tb/      feedback (tb/ only when tensorboard is installed)
 
-    run = load_run("runs/pvi", device="cpu")
-    actions = run.policy.sample(batch, steps=4)      # [B, horizon, action_dim], normalized
+run = load_run("runs/pvi", device="cpu")
+actions = run.policy.sample(batch, steps=4)      # [B, horizon, action_dim], normalized
 """
 
 from __future__ import annotations
@@ -109,7 +109,9 @@ def _checkpoint_at(run_dir: Path, step: int | None) -> Checkpoint:
     path = run_dir / "checkpoints" / step_dirname(step)
     ckpt = require_checkpoint(path) if path.exists() else None
     if ckpt is None:
-        raise UserError(f"{run_dir}: checkpoint of step {step} (the one the fine-tune was trained on) is gone")
+        raise UserError(
+            f"{run_dir}: checkpoint of step {step} (the one the fine-tune was trained on) is gone"
+        )
     return ckpt
 
 

@@ -176,7 +176,9 @@ def prepare(cfg: TrainConfig, world_size: int = 1) -> Prepared:
 
 def check_run_dir(out: Path, resume: bool, overwrite: bool) -> None:
     if resume and overwrite:
-        raise UserError("--resume and --overwrite are exclusive: resume continues a run, overwrite deletes it")
+        raise UserError(
+            "--resume and --overwrite are exclusive: resume continues a run, overwrite deletes it"
+        )
     exists = out.exists() and any(out.iterdir())
     if resume and not (out / CONFIG_FILE).is_file():
         raise UserError(f"{out}: nothing to resume (no {CONFIG_FILE}); drop --resume to start the run")
@@ -193,7 +195,9 @@ def _check_resume_config(out: Path, cfg: TrainConfig, record: RunRecord) -> None
     diff = [k for k in a if k not in _RESUME_FREE and a[k] != b[k]]
     if diff:
         details = ", ".join(f"{k}: run {a[k]!r} vs now {b[k]!r}" for k in diff)
-        raise UserError(f"{out}/{CONFIG_FILE}: --resume with other settings ({details}); use the run's settings")
+        raise UserError(
+            f"{out}/{CONFIG_FILE}: --resume with other settings ({details}); use the run's settings"
+        )
     if [c.fingerprint for c in stored.caches] != [c.fingerprint for c in record.caches]:
         raise UserError(f"{out}: the caches changed since the run started (fingerprints differ)")
     if stored.world_size != record.world_size:

@@ -59,4 +59,11 @@ def make_method(
     )
 
 
-__all__ = ["AuxProjector", "InjectionMethod", "get_method_class", "list_methods", "make_method", "zero_module"]
+__all__ = [
+    "AuxProjector",
+    "InjectionMethod",
+    "get_method_class",
+    "list_methods",
+    "make_method",
+    "zero_module",
+]

@@ -51,12 +51,16 @@ class AuxProjector(nn.Module):
     def forward(self, aux: Mapping[str, Tensor]) -> Tensor:
         missing = sorted(set(self.proj) - set(aux))
         if missing:
-            raise KeyError(f"batch['aux'] lacks encoder(s) {missing}; it has {sorted(aux)}; the method was built for {sorted(self.proj)}")
+            raise KeyError(
+                f"batch['aux'] lacks encoder(s) {missing}; it has {sorted(aux)}; the method was built for {sorted(self.proj)}"
+            )
         tokens = []
         for name, layer in self.proj.items():
             x = aux[name]
             if x.ndim != 3 or x.shape[-1] != layer.in_features:
-                raise ValueError(f"batch['aux'][{name!r}] has shape {tuple(x.shape)}; expected [B, N, {layer.in_features}]")
+                raise ValueError(
+                    f"batch['aux'][{name!r}] has shape {tuple(x.shape)}; expected [B, N, {layer.in_features}]"
+                )
             tokens.append(layer(x.to(layer.weight.dtype)))
         return torch.cat(tokens, dim=1)
 
@@ -103,7 +107,9 @@ class InjectionMethod(nn.Module):
         """Fill copied submodules from the base head with load_state_dict (default: nothing)."""
 
     @classmethod
-    def from_base(cls, head: FlowMatchingActionHead, aux_dims: Mapping[str, int] | None = None, **kwargs: Any) -> InjectionMethod:
+    def from_base(
+        cls, head: FlowMatchingActionHead, aux_dims: Mapping[str, int] | None = None, **kwargs: Any
+    ) -> InjectionMethod:
         policy = cls(head, aux_dims, **kwargs)
         policy.copy_from_base()
         policy.set_requires_grad()
@@ -150,13 +156,19 @@ class InjectionMethod(nn.Module):
     def checkpoint_names(self) -> list[str]:
         """Trainable parameters plus frozen new ones (a frozen projector): what a checkpoint stores."""
         base = self.base_derived_modules()
-        return [n for n, p in self.named_parameters() if p.requires_grad or not (n.startswith("head.") or _under(n, base))]
+        return [
+            n
+            for n, p in self.named_parameters()
+            if p.requires_grad or not (n.startswith("head.") or _under(n, base))
+        ]
 
     def trainable_state_dict(self) -> dict[str, Tensor]:
         params = dict(self.named_parameters())
         return {n: params[n].detach() for n in self.checkpoint_names()}
 
-    def load_trainable_state_dict(self, state_dict: Mapping[str, Tensor], strict: bool = True) -> tuple[list[str], list[str]]:
+    def load_trainable_state_dict(
+        self, state_dict: Mapping[str, Tensor], strict: bool = True
+    ) -> tuple[list[str], list[str]]:
         """Copy a trainable_state_dict back; strict: keys and shapes must match exactly."""
         names = self.checkpoint_names()
         missing = sorted(set(names) - set(state_dict))
@@ -200,7 +212,9 @@ class InjectionMethod(nn.Module):
     def batch_aux(self, batch: Mapping[str, Any]) -> Mapping[str, Tensor]:
         aux = batch.get(keys.B_AUX)
         if aux is None:
-            raise KeyError(f"method {self.name!r} needs batch['{keys.B_AUX}'] with encoder(s) {sorted(self.aux_dims)}")
+            raise KeyError(
+                f"method {self.name!r} needs batch['{keys.B_AUX}'] with encoder(s) {sorted(self.aux_dims)}"
+            )
         return aux
 
     def loss(self, batch: Mapping[str, Any], **kwargs: Any) -> tuple[Tensor, dict[str, float]]:
@@ -214,7 +228,9 @@ class InjectionMethod(nn.Module):
         """Euler sampling -> [B, H, action_dim]; kwargs: generator, noise [B, H, A_max]."""
         ctx = self.head.encode_context(batch, training=False)
         aux = self.encode_aux(batch)
-        return self.head.flow_sample(ctx, lambda x, tau: self.velocity(ctx, aux, x, tau), steps=steps, **kwargs)
+        return self.head.flow_sample(
+            ctx, lambda x, tau: self.velocity(ctx, aux, x, tau), steps=steps, **kwargs
+        )
 
     def forward(self, batch: Mapping[str, Any], **kwargs: Any) -> tuple[Tensor, dict[str, float]]:
         return self.loss(batch, **kwargs)

@@ -18,7 +18,9 @@ class ConcatInjection(InjectionMethod):
     name = "concat"
 
     def build(self) -> None:
-        self.aux_projector = self.make_aux_projector(self.cfg.backbone_embedding_dim, zero_when_zero_init=False)
+        self.aux_projector = self.make_aux_projector(
+            self.cfg.backbone_embedding_dim, zero_when_zero_init=False
+        )
 
     def encode_aux(self, batch: Mapping[str, Any]) -> list[Tensor | None]:
         tokens = self.aux_projector(self.batch_aux(batch))  # (B, L, 2048)

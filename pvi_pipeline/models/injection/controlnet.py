@@ -34,18 +34,30 @@ class ControlNetInjection(InjectionMethod):
         self.aux_condition = zero_module(nn.Linear(D, D)) if self.zero_init else nn.Linear(D, D)
         self.branch = self.make_branch()
         self.injectors = nn.ModuleList(
-            [zero_module(nn.Linear(D, D)) if self.zero_init else nn.Linear(D, D) for _ in range(self.cfg.num_layers)]
+            [
+                zero_module(nn.Linear(D, D)) if self.zero_init else nn.Linear(D, D)
+                for _ in range(self.cfg.num_layers)
+            ]
         )
 
     def copy_from_base(self) -> None:
         self.copy_dit(self.branch)
 
     def frozen_modules(self) -> list[str]:
-        return ["head.model", "head.vlln", "head.vl_self_attention", "branch.proj_out_1", "branch.proj_out_2", *super().frozen_modules()]
+        return [
+            "head.model",
+            "head.vlln",
+            "head.vl_self_attention",
+            "branch.proj_out_1",
+            "branch.proj_out_2",
+            *super().frozen_modules(),
+        ]
 
     def encode_aux(self, batch: Mapping[str, Any]) -> Tensor:
         tokens = self.aux_projector(self.batch_aux(batch))  # (B, L, D)
-        pooled = F.adaptive_avg_pool1d(tokens.transpose(1, 2), self.cfg.sequence_length).transpose(1, 2)  # (B, M, D)
+        pooled = F.adaptive_avg_pool1d(tokens.transpose(1, 2), self.cfg.sequence_length).transpose(
+            1, 2
+        )  # (B, M, D)
         return self.aux_condition(pooled)
 
     def velocity(self, ctx: HeadContext, aux: Tensor, x_t: Tensor, tau: Tensor) -> Tensor:

@@ -36,17 +36,29 @@ class PVIInjection(InjectionMethod):
 
     def build(self) -> None:
         D = self.cfg.inner_dim
-        self.aux_projector = self.make_aux_projector(self.cfg.backbone_embedding_dim, zero_when_zero_init=True)
+        self.aux_projector = self.make_aux_projector(
+            self.cfg.backbone_embedding_dim, zero_when_zero_init=True
+        )
         self.branch = self.make_branch()
         self.injectors = nn.ModuleList(
-            [zero_module(nn.Linear(D, D)) if self.zero_init else nn.Linear(D, D) for _ in range(self.cfg.num_layers)]
+            [
+                zero_module(nn.Linear(D, D)) if self.zero_init else nn.Linear(D, D)
+                for _ in range(self.cfg.num_layers)
+            ]
         )
 
     def copy_from_base(self) -> None:
         self.copy_dit(self.branch)
 
     def frozen_modules(self) -> list[str]:
-        return ["head.model", "head.vlln", "head.vl_self_attention", "branch.proj_out_1", "branch.proj_out_2", *super().frozen_modules()]
+        return [
+            "head.model",
+            "head.vlln",
+            "head.vl_self_attention",
+            "branch.proj_out_1",
+            "branch.proj_out_2",
+            *super().frozen_modules(),
+        ]
 
     def encode_aux(self, batch: Mapping[str, Any]) -> Tensor:
         return self.aux_projector(self.batch_aux(batch))  # (B, L, 2048)

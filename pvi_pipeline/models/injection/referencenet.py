@@ -38,7 +38,13 @@ class ReferenceNetInjection(InjectionMethod):
         self.copy_dit(self.branch)
 
     def frozen_modules(self) -> list[str]:
-        return ["head.vlln", "head.vl_self_attention", "branch.proj_out_1", "branch.proj_out_2", *super().frozen_modules()]
+        return [
+            "head.vlln",
+            "head.vl_self_attention",
+            "branch.proj_out_1",
+            "branch.proj_out_2",
+            *super().frozen_modules(),
+        ]
 
     def source_block(self, i: int) -> int:
         """Branch block whose output feeds main cross block i: the end of the pair (i, i + 1)."""
@@ -50,7 +56,9 @@ class ReferenceNetInjection(InjectionMethod):
 
     def velocity(self, ctx: HeadContext, aux: Tensor, x_t: Tensor, tau: Tensor) -> Tensor:
         temb = self.branch.timestep_encoder(tau)
-        ref_states = self.branch.run_blocks(aux, ctx.vl_tokens, temb, context_mask=ctx.vl_mask)  # (B, L, D) each
+        ref_states = self.branch.run_blocks(
+            aux, ctx.vl_tokens, temb, context_mask=ctx.vl_mask
+        )  # (B, L, D) each
         extra: list[Tensor | None] = [None] * self.cfg.num_layers
         for key, proj in self.reference_projectors.items():
             i = int(key)

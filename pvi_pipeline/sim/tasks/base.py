@@ -125,6 +125,10 @@ class Task:
         """The scripted expert's waypoints, from the privileged state right after reset."""
         raise NotImplementedError
 
+    def refine_plan(self, data: mujoco.MjData, plan: Plan, t: int) -> None:
+        """Called by the expert before each step t: adjust later waypoints from the current state
+        (closed-loop corrections, e.g. for how an object sits in the gripper). Default: none."""
+
     # --- helpers for success checks -------------------------------------------------------
     def contacts(self, data: mujoco.MjData) -> set[tuple[int, int]]:
         """Pairs of touching geom ids, both orders."""

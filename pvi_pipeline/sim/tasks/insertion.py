@@ -1,6 +1,6 @@
 """insertion: the left arm picks the blue socket, the right arm picks the red peg, and they meet in
 the air so the peg goes into the socket and touches the pin (gym-aloha's task; ACT's waypoints
-compressed to 300 steps, final offset +-0.04 instead of +-0.05 so the peg reaches the pin)."""
+compressed to 300 steps, final offset +-0.04 instead of +-0.05 so the peg reaches the pin; a peg grasped off-centre is pushed further in)."""
 
 from __future__ import annotations
 
@@ -22,6 +22,7 @@ SOCKET_REST_Z = 0.022  # bottom wall resting on the table
 MEET = np.array([0.0, 0.5, 0.15])
 INSERT_OFFSET = 0.04
 LIFT_RIGHT = 0.00715  # ACT's height correction of the peg relative to the socket
+ALIGN_STEP = 214  # both objects lifted and held apart: measure the misalignment here
 
 
 class Insertion(Task):
@@ -67,6 +68,18 @@ class Insertion(Task):
             and not self.touching(data, ["peg"], [TABLE_GEOM], pairs)
             and not self.touching(data, [*walls, "pin"], [TABLE_GEOM], pairs)
         )
+
+    def refine_plan(self, data, plan: Plan, t: int) -> None:
+        # Both objects are held apart in the air by now. A grasp that lands off-centre along the
+        # peg leaves it short of the pin: push the peg's last approach further by that amount.
+        if t != ALIGN_STEP:
+            return
+        gap = data.body("peg").xpos[0] - data.body("socket").xpos[0]
+        expected_final = gap - 2 * (0.1 - INSERT_OFFSET)  # the TCPs close in by this much
+        push = float(np.clip(2 * INSERT_OFFSET - expected_final, -0.02, 0.0))
+        for waypoint in plan.right:
+            if waypoint.t > ALIGN_STEP:
+                waypoint.xyz = waypoint.xyz + [push, 0.0, 0.0]
 
     def plan(self, data) -> Plan:
         peg = data.body("peg").xpos.copy()
