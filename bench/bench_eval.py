@@ -141,15 +141,25 @@ def main() -> None:
     # so process start-up and policy loading (paid once per worker) are reported apart.
     total, steady = {}, {}
     for workers in (1, 2):
-        wall, _, done = timed_eval(tmp / f"workers{workers}", run=str(run), tasks=[args.task],
-                                   episodes=args.worker_episodes, max_steps=args.max_steps, workers=workers,
-                                   seed=200)
+        wall, _, done = timed_eval(
+            tmp / f"workers{workers}",
+            run=str(run),
+            tasks=[args.task],
+            episodes=args.worker_episodes,
+            max_steps=args.max_steps,
+            workers=workers,
+            seed=200,
+        )
         total[workers] = 60.0 * args.worker_episodes / wall
         steady[workers] = 60.0 * (len(done) - workers) / (done[-1] - done[workers - 1])
-        print(f"workers {workers}: {args.worker_episodes} rollouts in {wall:.1f} s = {total[workers]:.1f} rollouts/min "
-              f"with start-up; steady state {steady[workers]:.1f} rollouts/min (first done at {done[0]:.1f} s)")
-    print(f"speedup 2 vs 1 workers: steady {steady[2] / steady[1]:.2f}x, with start-up {total[2] / total[1]:.2f}x "
-          "(goal >= 1.8x on 2 free cores)")
+        print(
+            f"workers {workers}: {args.worker_episodes} rollouts in {wall:.1f} s = {total[workers]:.1f} rollouts/min "
+            f"with start-up; steady state {steady[workers]:.1f} rollouts/min (first done at {done[0]:.1f} s)"
+        )
+    print(
+        f"speedup 2 vs 1 workers: steady {steady[2] / steady[1]:.2f}x, with start-up {total[2] / total[1]:.2f}x "
+        "(goal >= 1.8x on 2 free cores)"
+    )
     sys.stdout.flush()
 
 

@@ -28,6 +28,11 @@ app = typer.Typer(
 # (command name, module under pvi_pipeline.stages). One line per stage.
 COMMANDS: list[tuple[str, str]] = [
     ("tasks", "tasks"),
+    ("demos", "demos"),
+    ("extract", "extract"),
+    ("train", "train"),
+    ("eval", "eval"),
+    ("report", "report"),
     ("params", "params"),
     ("status", "status"),
     ("experiment", "experiment"),

@@ -34,21 +34,37 @@ def make_dataset(root: Path, steps: int = 40, task: str = TASK, seed: int = DEMO
     env.close()
     out = root / "demos"
     with LeRobotWriter(out, fps=int(SimEnv.fps), views=list(VIEWS), image_size=IMAGE_SIZE) as writer:
-        writer.add_episode({v: np.stack(f) for v, f in frames.items()}, np.stack(states).astype(np.float32),
-                           np.stack(actions).astype(np.float32), task=get_task(task).instruction, seed=seed,
-                           extra={"sim_task": task})
+        writer.add_episode(
+            {v: np.stack(f) for v, f in frames.items()},
+            np.stack(states).astype(np.float32),
+            np.stack(actions).astype(np.float32),
+            task=get_task(task).instruction,
+            seed=seed,
+            extra={"sim_task": task},
+        )
     return out
 
 
 def make_cache(
-    dataset: Path, root: Path, anchor_stride: int = 1, encoders=("vjepa2-tiny",), batch_size: int = 16, name="cache"
+    dataset: Path,
+    root: Path,
+    anchor_stride: int = 1,
+    encoders=("vjepa2-tiny",),
+    batch_size: int = 16,
+    name="cache",
 ) -> Path:
     from pvi_pipeline.cache.extraction import ExtractJob
     from pvi_pipeline.stages.extract import run
 
-    job = ExtractJob(datasets=[str(dataset)], out=str(root / f"{name}.zarr"), encoders=list(encoders),
-                     vlm="vlm-tiny", anchor_stride=anchor_stride, torch_threads=1,
-                     batch_size=batch_size)
+    job = ExtractJob(
+        datasets=[str(dataset)],
+        out=str(root / f"{name}.zarr"),
+        encoders=list(encoders),
+        vlm="vlm-tiny",
+        anchor_stride=anchor_stride,
+        torch_threads=1,
+        batch_size=batch_size,
+    )
     _, failed = run(job, progress=False)
     assert failed == 0
     return Path(job.out)
@@ -58,8 +74,17 @@ def make_run(cache: Path, root: Path, method: str, init: Path | None = None, ste
     from pvi_pipeline.schemas.run import TrainConfig
     from pvi_pipeline.training.session import train
 
-    cfg = TrainConfig(caches=[str(cache)], method=method, out=str(root / f"run-{method}"), steps=steps,
-                      batch_size=4, checkpoint_every=steps, log_every=1, init=str(init) if init else None,
-                      aux=list(aux), seed=0)
+    cfg = TrainConfig(
+        caches=[str(cache)],
+        method=method,
+        out=str(root / f"run-{method}"),
+        steps=steps,
+        batch_size=4,
+        checkpoint_every=steps,
+        log_every=1,
+        init=str(init) if init else None,
+        aux=list(aux),
+        seed=0,
+    )
     train(cfg, progress=False, device="cpu")
     return Path(cfg.out)

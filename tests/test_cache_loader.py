@@ -37,7 +37,9 @@ def test_exact_resume_matches_uninterrupted(caches):
     for want in full[5:]:
         got = next(resumed)
         assert _ids(got) == _ids(want)
-        assert torch.equal(got[keys.B_AUX]["vjepa2"].view(torch.int16), want[keys.B_AUX]["vjepa2"].view(torch.int16))
+        assert torch.equal(
+            got[keys.B_AUX]["vjepa2"].view(torch.int16), want[keys.B_AUX]["vjepa2"].view(torch.int16)
+        )
         assert torch.equal(got[keys.B_ACTION], want[keys.B_ACTION])
     other_seed = CacheLoader([a.path, b.path], batch_size=4, seed=4)
     assert [_ids(next(other_seed)) for _ in range(3)] != [_ids(x) for x in full[:3]]
@@ -99,7 +101,9 @@ def test_clear_errors(caches, tmp_path):
     from pvi_pipeline.cache.store import CacheStore
     from pvi_pipeline.cache.synthetic import synthetic_layout, synthetic_units
 
-    empty = CacheStore.create(tmp_path / "empty.zarr", synthetic_layout(), {"state": {}, "action": {}}, synthetic_units(2))
+    empty = CacheStore.create(
+        tmp_path / "empty.zarr", synthetic_layout(), {"state": {}, "action": {}}, synthetic_units(2)
+    )
     with pytest.raises(UserError, match="no committed samples"):
         CacheLoader(empty.path)
 

@@ -116,10 +116,10 @@ def test_resume_after_interruption_has_no_duplicates(tmp_path):
         for e in range(2):
             w.add_episode(*episodes[e], task="t", seed=e)
         # Killed while writing episode 2: its video reached disk, its parquet and commit did not.
-        write_video(
-            root / "videos/observation.images.cam_high/chunk-000/file-002.mp4", smooth_frames(5, *SIZE), FPS
-        )
+        stray = root / "videos/observation.images.cam_high/chunk-000/file-002.mp4"
+        write_video(stray, smooth_frames(5, *SIZE), FPS)
     assert open_dataset(root).episodes == [0, 1]
+    assert not stray.exists()  # removed on finalize: LeRobot globs every file under data/ and videos/
     with LeRobotWriter(root, fps=FPS, views=VIEWS, image_size=SIZE) as w:
         assert w.num_episodes == 2
         for e in range(w.num_episodes, 4):
@@ -142,6 +142,21 @@ def test_resume_with_other_schema_or_without_resume_is_refused(dataset, tmp_path
         LeRobotWriter(root, fps=FPS, views=VIEWS, image_size=SIZE, resume=False)
 
 
+def test_second_writer_on_same_folder_is_refused(tmp_path):
+    with LeRobotWriter(tmp_path / "ds", fps=FPS, views=VIEWS, image_size=SIZE):
+        with pytest.raises(UserError, match="another"):
+            LeRobotWriter(tmp_path / "ds", fps=FPS, views=VIEWS, image_size=SIZE)
+    LeRobotWriter(tmp_path / "ds", fps=FPS, views=VIEWS, image_size=SIZE).close()  # free again
+
+
+def test_writer_refuses_foreign_dataset(dataset, tmp_path):
+    root = _copy(dataset, tmp_path)
+    shutil.rmtree(root / "meta/pvi_commits")  # now it looks like a dataset lerobot wrote
+    with pytest.raises(UserError, match="not written by LeRobotWriter"):
+        LeRobotWriter(root, fps=FPS, views=VIEWS, image_size=SIZE)
+    assert open_dataset(root).episodes == [0, 1, 2]  # untouched
+
+
 def test_writer_rejects_bad_episodes(tmp_path):
     w = LeRobotWriter(tmp_path / "ds", fps=FPS, views=VIEWS, image_size=SIZE)
     frames, state, action = random_episode(10, VIEWS, SIZE)
@@ -157,6 +172,7 @@ def test_writer_rejects_bad_episodes(tmp_path):
         w.add_episode({**frames, "cam_high": frames["cam_high"][:9]}, state, action, task="t")
     assert err.value.field == "observation.images.cam_high"
     assert w.num_episodes == 0
+    w.close()
 
 
 # ---------------------------------------------------------------------------- reader errors

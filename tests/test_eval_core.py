@@ -40,16 +40,29 @@ def test_rollout_seeds_are_disjoint_from_demo_seeds(tmp_path):
     # Seeds recorded by a demos stage: info.json list and a per-episode parquet column.
     (tmp_path / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
     (tmp_path / "meta" / "info.json").write_text(json.dumps({"demo_seeds": [1, 2]}))
-    pq.write_table(pa.table({"episode_index": [0, 1], "seed": [7, 9]}),
-                   tmp_path / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
-    (tmp_path / "meta" / "pvi_seeds.json").write_text(json.dumps({"episodes": [{"episode_index": 0, "seed": 11}]}))
+    pq.write_table(
+        pa.table({"episode_index": [0, 1], "seed": [7, 9]}),
+        tmp_path / "meta" / "episodes" / "chunk-000" / "file-000.parquet",
+    )
+    (tmp_path / "meta" / "pvi_seeds.json").write_text(
+        json.dumps({"episodes": [{"episode_index": 0, "seed": 11}]})
+    )
     assert demo_seeds_of_dataset(tmp_path) == {1, 2, 7, 9, 11}
     assert demo_seeds_of_dataset(tmp_path / "missing") == set()
 
 
 def _record(task, ix, success, video=""):
-    return rio.RolloutRecord(task=task, episode_ix=ix, seed=EVAL_SEED_BASE + ix, success=success, steps=10 + ix,
-                             time_s=0.5, in_training_tasks=task != "b", policy="p", video=video)
+    return rio.RolloutRecord(
+        task=task,
+        episode_ix=ix,
+        seed=EVAL_SEED_BASE + ix,
+        success=success,
+        steps=10 + ix,
+        time_s=0.5,
+        in_training_tasks=task != "b",
+        policy="p",
+        video=video,
+    )
 
 
 def test_parts_commit_resume_and_merge_order(tmp_path):
@@ -59,8 +72,12 @@ def test_parts_commit_resume_and_merge_order(tmp_path):
     (tmp_path / rio.PARTS_DIR / ".a__000002.parquet.xyz.tmp").write_bytes(b"garbage")
     assert rio.finished_rollouts(tmp_path) == {("a", 0), ("a", 1), ("b", 0), ("b", 1)}
     table = rio.merge_rollouts(tmp_path, ["b", "a"])
-    assert list(zip(table["task"].to_pylist(), table["episode_ix"].to_pylist())) == [
-        ("b", 0), ("b", 1), ("a", 0), ("a", 1)]
+    assert list(zip(table["task"].to_pylist(), table["episode_ix"].to_pylist(), strict=True)) == [
+        ("b", 0),
+        ("b", 1),
+        ("a", 0),
+        ("a", 1),
+    ]
     assert rio.read_rollouts(tmp_path).equals(table)
     kept = rio.merge_rollouts(tmp_path, ["a", "b"], keep={("a", 0), ("b", 0)})
     assert kept.num_rows == 2
@@ -69,9 +86,14 @@ def test_parts_commit_resume_and_merge_order(tmp_path):
 
 
 def test_eval_info_has_lerobot_shape():
-    rows = [_record("a", 0, True, "videos/g_a/eval_episode_0.mp4"), _record("a", 1, False),
-            _record("b", 0, True), _record("b", 1, True)]
+    rows = [
+        _record("a", 0, True, "videos/g_a/eval_episode_0.mp4"),
+        _record("a", 1, False),
+        _record("b", 0, True),
+        _record("b", 1, True),
+    ]
     from dataclasses import asdict
+
     table = pa.Table.from_pylist([asdict(r) for r in rows], schema=rio.SCHEMA)
     info = build_eval_info(table, {"a": "g1", "b": "g2"}, eval_s=4.0)
     assert set(info) >= {"per_episode", "aggregated", "per_task", "per_group", "overall"}

@@ -66,14 +66,18 @@ def test_online_features_equal_cached_features(recorded, cache_name):
             want = cached[name][row]
             assert got.dtype == want.dtype == np.float32
             if cache_name == "b1":
-                assert np.array_equal(got, want), f"{name} differs at anchor {t}: max |d| {np.abs(got - want).max()}"
+                assert np.array_equal(got, want), (
+                    f"{name} differs at anchor {t}: max |d| {np.abs(got - want).max()}"
+                )
             else:  # extract's default batch of 16: same values up to float32 rounding of the kernels
                 np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5, err_msg=f"{name} at anchor {t}")
         assert np.array_equal(online["vl_mask"][0].numpy(), cached["vl_mask"][row])
         compared += 1
     assert compared == len(anchors)
     # The history timestamps are the dataset's (t / fps as float32), so windows index the same frames.
-    assert np.array_equal(np.asarray(history.timestamps, dtype=np.float32), episode.timestamp.astype(np.float32))
+    assert np.array_equal(
+        np.asarray(history.timestamps, dtype=np.float32), episode.timestamp.astype(np.float32)
+    )
     # Only the frames a window can still reach are kept.
     assert len(history.frames) <= int(np.ceil(history.lookback_s * episode.fps)) + 3
 
@@ -84,7 +88,9 @@ def test_frame_history_gives_the_extract_window():
     spec = WindowSpec(num_frames=4, sample_fps=4.0)
     history = FrameHistory(fps=50.0, lookback_s=3 / 4.0)
     for t in range(60):
-        history.append({"cam_high": np.full((2, 2, 3), t, np.uint8), "cam_left_wrist": np.zeros((2, 2, 3), np.uint8)})
+        history.append(
+            {"cam_high": np.full((2, 2, 3), t, np.uint8), "cam_left_wrist": np.zeros((2, 2, 3), np.uint8)}
+        )
     full_ts = np.arange(60, dtype=np.float64) / 50.0
     idx = window_frame_indices(full_ts.astype(np.float32), 59, spec)
     assert list(idx) == [22, 34, 47, 59] or list(idx) == list(window_frame_indices(full_ts, 59, spec))

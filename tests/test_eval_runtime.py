@@ -82,8 +82,16 @@ def test_eval_of_unseen_task_is_allowed_and_labelled_and_report_builds(runs, tmp
     root, base, pvi = runs
     evals = []
     for run in (base, pvi):
-        cfg = EvalConfig(out=str(tmp_path / run.name), run=str(run), tasks=["transfer_cube", "insertion"],
-                         episodes=1, seed=10, max_steps=12, videos=1, progress=False)
+        cfg = EvalConfig(
+            out=str(tmp_path / run.name),
+            run=str(run),
+            tasks=["transfer_cube", "insertion"],
+            episodes=1,
+            seed=10,
+            max_steps=12,
+            videos=1,
+            progress=False,
+        )
         result = run_eval(cfg)
         rows = {r["task"]: r for r in result.table.to_pylist()}
         assert rows["transfer_cube"]["in_training_tasks"] is True
@@ -98,7 +106,7 @@ def test_eval_of_unseen_task_is_allowed_and_labelled_and_report_builds(runs, tmp
     report = build_report(evals, tmp_path / "report", baseline="run-base")
     text = report.read_text()
     assert "| Task | run-base (base) | run-pvi (pvi) |" in text
-    assert f"`insertion` |" in text and "(0/1) †" in text
+    assert "`insertion` |" in text and "(0/1) †" in text
     assert "Δ vs. run-base (pp)" in text
     # Parameter breakdown in the paper's rows: PVI trains a plug-in branch, its main DiT is frozen.
     lines = {line.split("|")[1].strip(): line for line in text.splitlines() if line.startswith("|")}
@@ -113,6 +121,14 @@ def test_rollout_seeds_never_reuse_a_training_demo_seed(runs, tmp_path):
     _, _, pvi = runs
     # --seed 0: rollout seeds 2**30, 2**30 + 1, ... and the demo used 2**30 + 1.
     with pytest.raises(UserError, match="training demos"):
-        run_eval(EvalConfig(out=str(tmp_path / "clash"), run=str(pvi), tasks=["transfer_cube"], episodes=2,
-                            seed=0, progress=False))
+        run_eval(
+            EvalConfig(
+                out=str(tmp_path / "clash"),
+                run=str(pvi),
+                tasks=["transfer_cube"],
+                episodes=2,
+                seed=0,
+                progress=False,
+            )
+        )
     assert not (tmp_path / "clash" / "rollouts.parquet").exists()

@@ -21,8 +21,9 @@ SMALL = (48, 64)  # rendering cost is per pixel: tiny frames keep video tests fa
 
 
 def _cfg(tmp_path, name, **kw):
-    base = dict(out=str(tmp_path / name), tasks=[TASK], episodes=3, seed=0, videos=0, image_size=SMALL,
-                progress=False)
+    base = dict(
+        out=str(tmp_path / name), tasks=[TASK], episodes=3, seed=0, videos=0, image_size=SMALL, progress=False
+    )
     return EvalConfig(**(base | kw))
 
 
@@ -49,6 +50,7 @@ def test_zero_and_random_policies_fail(tmp_path, policy):
     assert [r["success"] for r in rows] == [False, False]
     # They ran the whole episode (no early stop without success).
     from pvi_pipeline.sim import get_task
+
     assert all(r["steps"] == get_task(TASK).max_steps for r in rows)
     assert result.eval_info["overall"]["pc_success"] == 0.0
 
@@ -101,3 +103,22 @@ def test_two_workers_give_the_same_table(tmp_path):
     two = run_eval(_cfg(tmp_path, "w2", policy="random", episodes=4, max_steps=40, workers=2))
     assert _table_without_time(one.out) == _table_without_time(two.out)
     assert np.isfinite(two.eval_info["overall"]["eval_s"])
+
+
+def test_dask_scheduler_gives_the_same_table(tmp_path):
+    from distributed import LocalCluster
+
+    local = run_eval(_cfg(tmp_path, "local", policy="random", episodes=3, max_steps=30))
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster:
+        dask = run_eval(
+            _cfg(
+                tmp_path,
+                "dask",
+                policy="random",
+                episodes=3,
+                max_steps=30,
+                scheduler=cluster.scheduler_address,
+            )
+        )
+    assert dask.ran == 3
+    assert _table_without_time(local.out) == _table_without_time(dask.out)

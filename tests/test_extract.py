@@ -20,7 +20,15 @@ from pvi_pipeline.stages.extract import run
 
 
 def _job(ds, out, **kw) -> ExtractJob:
-    base = dict(datasets=[str(d) for d in ds], out=str(out), encoders=["vjepa2-tiny"], vlm=None, frames=2, anchor_stride=2, batch_size=8)
+    base = dict(
+        datasets=[str(d) for d in ds],
+        out=str(out),
+        encoders=["vjepa2-tiny"],
+        vlm=None,
+        frames=2,
+        anchor_stride=2,
+        batch_size=8,
+    )
     return ExtractJob(**(base | kw))
 
 
@@ -42,7 +50,14 @@ def test_store_contents_and_rerun_is_noop(reference, dataset):
     out, digests = reference
     store = CacheStore.open(out)
     assert store.manifest().num_rows == sum(len(range(0, n, 2)) for n in (8, 9, 10))
-    assert set(store.stats) == {"state", "action"} and set(store.stats["state"]) >= {"mean", "std", "min", "max", "q01", "q99"}
+    assert set(store.stats) == {"state", "action"} and set(store.stats["state"]) >= {
+        "mean",
+        "std",
+        "min",
+        "max",
+        "q01",
+        "q99",
+    }
     assert store.layout.features["vjepa2"].large and not store.layout.features["state"].large
     text, failed = run(_job([dataset], out), progress=False)
     assert failed == 0 and "0 units extracted now" in text
@@ -107,7 +122,10 @@ def test_dask_local_cluster_equals_local_run(tmp_path, dataset, reference):
     from distributed import Client, LocalCluster
 
     out = tmp_path / "dask.zarr"
-    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster, Client(cluster) as client:
+    with (
+        LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None) as cluster,
+        Client(cluster) as client,
+    ):
         text, failed = run(_job([dataset], out), scheduler=client, progress=False)
     assert failed == 0
     assert array_digests(out) == reference[1]
@@ -174,7 +192,15 @@ def test_several_datasets_get_unique_units_and_keep_tasks(tmp_path, dataset):
 
 
 def test_dry_run_shows_paper_sizes(dataset):
-    job = _job([dataset], "/nonexistent/never.zarr", encoders=["vjepa2-vitg-384"], vlm=None, frames=8, anchor_stride=1, device="cuda")
+    job = _job(
+        [dataset],
+        "/nonexistent/never.zarr",
+        encoders=["vjepa2-vitg-384"],
+        vlm=None,
+        frames=8,
+        anchor_stride=1,
+        device="cuda",
+    )
     text, failed = run(job, dry_run=True)
     assert "19.5 MB" in text and "bfloat16" in text and "[6912, 1408]" in text
     assert not Path("/nonexistent/never.zarr").exists()

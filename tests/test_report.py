@@ -29,8 +29,23 @@ def two_evals(tmp_path_factory):
     app.command()(eval_stage.command)
     runner = CliRunner()
     for name in ("zero", "expert"):
-        res = runner.invoke(app, ["--policy", name, "--task", "transfer_cube", "--episodes", "2", "--videos", "0",
-                                  "--image-size", "48x64", "--out", str(root / name)])
+        res = runner.invoke(
+            app,
+            [
+                "--policy",
+                name,
+                "--task",
+                "transfer_cube",
+                "--episodes",
+                "2",
+                "--videos",
+                "0",
+                "--image-size",
+                "48x64",
+                "--out",
+                str(root / name),
+            ],
+        )
         assert res.exit_code == 0, res.output
         assert "transfer_cube" in res.output and "overall" in res.output
     return root / "zero", root / "expert"
@@ -59,7 +74,9 @@ def test_report_cli_and_errors(two_evals, tmp_path):
     zero, expert = two_evals
     app = typer.Typer()
     app.command()(report_stage.command)
-    res = CliRunner().invoke(app, [str(zero), str(expert), "--out", str(tmp_path / "r"), "--baseline", "expert"])
+    res = CliRunner().invoke(
+        app, [str(zero), str(expert), "--out", str(tmp_path / "r"), "--baseline", "expert"]
+    )
     assert res.exit_code == 0, res.output
     assert "Δ vs. expert (pp)" in (tmp_path / "r" / "report.md").read_text()
     with pytest.raises(UserError, match="baseline"):
@@ -73,8 +90,17 @@ def test_eval_cli_rejects_bad_options(tmp_path):
     app.command()(eval_stage.command)
     res = CliRunner().invoke(app, ["--task", "transfer_cube", "--out", str(tmp_path / "x")])
     assert isinstance(res.exception, UserError) and "--run" in str(res.exception)
-    res = CliRunner().invoke(app, ["--policy", "zero", "--task", "no_such_task", "--out", str(tmp_path / "y")])
+    res = CliRunner().invoke(
+        app, ["--policy", "zero", "--task", "no_such_task", "--out", str(tmp_path / "y")]
+    )
     assert isinstance(res.exception, UserError) and "known tasks" in str(res.exception)
     with pytest.raises(UserError, match="exclusive"):
-        run_eval(EvalConfig(out=str(tmp_path / "z"), tasks=["transfer_cube"], policy="zero", workers=2,
-                            scheduler="tcp://127.0.0.1:1"))
+        run_eval(
+            EvalConfig(
+                out=str(tmp_path / "z"),
+                tasks=["transfer_cube"],
+                policy="zero",
+                workers=2,
+                scheduler="tcp://127.0.0.1:1",
+            )
+        )

@@ -1,10 +1,10 @@
 """Zarr feature store, work-unit ledger, extraction of one episode, and the streaming loader.
 
-    from pvi_pipeline.cache import CacheStore, CacheLoader, extract_episode_features, store_status
+from pvi_pipeline.cache import CacheStore, CacheLoader, extract_episode_features, store_status
 """
 
 from pvi_pipeline.cache.features import extract_episode_features
-from pvi_pipeline.cache.ledger import Ledger, Lease
+from pvi_pipeline.cache.ledger import Lease, Ledger
 from pvi_pipeline.cache.loader import CacheLoader, to_torch
 from pvi_pipeline.cache.status import store_status
 from pvi_pipeline.cache.store import CacheStore, LeaseLost

@@ -120,7 +120,9 @@ def make_plan(job: ExtractJob, num_views: int | None = None) -> Plan:
     infos = [open_dataset(d) for d in job.datasets]
     views = {len(i.views) for i in infos}
     if len(views) != 1:
-        raise UserError(f"extract: datasets have different numbers of camera views {sorted(views)}; one store needs one")
+        raise UserError(
+            f"extract: datasets have different numbers of camera views {sorted(views)}; one store needs one"
+        )
     v = num_views or views.pop()
     window = WindowSpec(num_frames=job.frames, sample_fps=job.sample_fps, action_horizon=job.action_horizon)
     enc_specs, vlm_spec = encoder_specs(job)
@@ -130,7 +132,9 @@ def make_plan(job: ExtractJob, num_views: int | None = None) -> Plan:
 
     features = {}
     for s in enc_specs:
-        features[s.name] = feature_spec_for(s.name, (s.tokens(job.frames, v), s.width), s.out_dtype, "encoder")
+        features[s.name] = feature_spec_for(
+            s.name, (s.tokens(job.frames, v), s.width), s.out_dtype, "encoder"
+        )
     if vlm_spec is not None:
         features[VLM_FEATURE] = feature_spec_for(
             VLM_FEATURE, (vlm_spec.max_tokens, vlm_spec.width), vlm_spec.out_dtype, "vlm"
@@ -152,16 +156,28 @@ def make_plan(job: ExtractJob, num_views: int | None = None) -> Plan:
     for d, info in enumerate(infos):
         for ep, length in sorted(info.lengths.items()):
             n = len(range(0, length, job.anchor_stride))
-            units.append(UnitSpec(id=unit_id(d, ep), dataset_index=d, episode_index=ep, num_frames=length, num_samples=n))
+            units.append(
+                UnitSpec(
+                    id=unit_id(d, ep), dataset_index=d, episode_index=ep, num_frames=length, num_samples=n
+                )
+            )
     layout = CacheLayout(
         datasets=[
-            DatasetRef(root=str(Path(i.root).resolve()), identity=i.identity, fps=i.fps, num_episodes=len(i.episodes), tasks=i.tasks)
+            DatasetRef(
+                root=str(Path(i.root).resolve()),
+                identity=i.identity,
+                fps=i.fps,
+                num_episodes=len(i.episodes),
+                tasks=i.tasks,
+            )
             for i in infos
         ],
         encoders={s.name: _spec_dict(s) for s in enc_specs},
         vlm=_spec_dict(vlm_spec) if vlm_spec is not None else {},
         window=window.to_dict(),
-        shrink=ShrinkOptions(anchor_stride=job.anchor_stride, spatial_pool=job.pool, last_tubelet_only=job.last_tubelet_only),
+        shrink=ShrinkOptions(
+            anchor_stride=job.anchor_stride, spatial_pool=job.pool, last_tubelet_only=job.last_tubelet_only
+        ),
         compress=job.compress,
         features=features,
     )
@@ -213,7 +229,9 @@ def prepare_store(job: ExtractJob, plan: Plan, overwrite: bool = False) -> Cache
         store._check_fingerprint(plan.layout.fingerprint())
         return store
     stats = dataset_stats(plan.infos)
-    return CacheStore.create(path, plan.layout, stats, plan.units, overwrite=overwrite, lease_timeout_s=job.lease_timeout_s)
+    return CacheStore.create(
+        path, plan.layout, stats, plan.units, overwrite=overwrite, lease_timeout_s=job.lease_timeout_s
+    )
 
 
 # -- the worker side ----------------------------------------------------------------------------
@@ -242,7 +260,12 @@ class Extractor:
             for n in job.encoders
         ]
         self.vlm = (
-            load_vlm(job.vlm, checkpoint=_checkpoint_for(job, job.vlm), device=job.device, dtype=getattr(torch, _dtype_for(job, job.vlm)))
+            load_vlm(
+                job.vlm,
+                checkpoint=_checkpoint_for(job, job.vlm),
+                device=job.device,
+                dtype=getattr(torch, _dtype_for(job, job.vlm)),
+            )
             if job.vlm
             else None
         )
@@ -285,7 +308,9 @@ def run_unit(job: ExtractJob, store: CacheStore, extractor: Extractor, unit: Uni
             episode = load_episode(job.datasets[unit.dataset_index], unit.episode_index)
             arrays = extractor.features(episode, timings)
             if len(arrays["frame_index"]) != unit.num_samples:
-                raise UserError(f"unit {unit.id}: {len(arrays['frame_index'])} samples, the plan says {unit.num_samples}")
+                raise UserError(
+                    f"unit {unit.id}: {len(arrays['frame_index'])} samples, the plan says {unit.num_samples}"
+                )
             store.write_unit(unit, arrays, lease=lease, extra={"timings": timings})
         except LeaseLost as err:
             return UnitResult(unit.id, "busy", reason=str(err))
@@ -295,7 +320,11 @@ def run_unit(job: ExtractJob, store: CacheStore, extractor: Extractor, unit: Uni
             store.ledger.mark_failed(unit.id, reason)
             return UnitResult(unit.id, "failed", reason=reason, seconds=time.perf_counter() - start)
         return UnitResult(
-            unit.id, "done", unit.num_samples, time.perf_counter() - start, encode_s=timings.get("encode_s", 0.0)
+            unit.id,
+            "done",
+            unit.num_samples,
+            time.perf_counter() - start,
+            encode_s=timings.get("encode_s", 0.0),
         )
     finally:
         lease.release()
@@ -326,7 +355,9 @@ def pending_units(store: CacheStore) -> list[UnitSpec]:
     return [u for u in store.units() if u.id not in done or not store.is_committed(u.id)]
 
 
-def run_local(job: ExtractJob, store: CacheStore, progress: bool = True, extractor: Extractor | None = None) -> list[UnitResult]:
+def run_local(
+    job: ExtractJob, store: CacheStore, progress: bool = True, extractor: Extractor | None = None
+) -> list[UnitResult]:
     """This process works through every unit until each is committed or has failed once.
 
     Units another live worker holds are revisited until they are committed or their lease goes
@@ -424,8 +455,14 @@ def run_workers(job: ExtractJob, store: CacheStore, workers: int, progress: bool
 
     todo = pending_units(store)
     job_json = job.model_dump_json()
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_process, initargs=(job_json, workers)) as pool:
-        results = _collect(pool.map(unit_task, [job_json] * len(todo), [u.model_dump_json() for u in todo]), len(todo), progress)
+    with ProcessPoolExecutor(
+        workers, mp_context=mp.get_context("spawn"), initializer=_init_process, initargs=(job_json, workers)
+    ) as pool:
+        results = _collect(
+            pool.map(unit_task, [job_json] * len(todo), [u.model_dump_json() for u in todo]),
+            len(todo),
+            progress,
+        )
     return _finish_busy(job, store, results, progress)
 
 
@@ -437,7 +474,9 @@ def run_dask(job: ExtractJob, store: CacheStore, scheduler: Any, progress: bool 
     try:
         todo = pending_units(store)
         job_json = job.model_dump_json()
-        futures = client.map(unit_task, [job_json] * len(todo), [u.model_dump_json() for u in todo], pure=False)
+        futures = client.map(
+            unit_task, [job_json] * len(todo), [u.model_dump_json() for u in todo], pure=False
+        )
         results = _collect((f.result() for f in as_completed(futures)), len(todo), progress)
     finally:
         if client is not scheduler:
@@ -445,7 +484,9 @@ def run_dask(job: ExtractJob, store: CacheStore, scheduler: Any, progress: bool 
     return _finish_busy(job, store, results, progress)
 
 
-def _finish_busy(job: ExtractJob, store: CacheStore, results: list[UnitResult], progress: bool) -> list[UnitResult]:
+def _finish_busy(
+    job: ExtractJob, store: CacheStore, results: list[UnitResult], progress: bool
+) -> list[UnitResult]:
     """Units that were held by some other process: wait for them here (or take them over)."""
     busy = [r for r in results if r.status == "busy"]
     if not busy:
@@ -468,7 +509,11 @@ def summarize(store: CacheStore, results: list[UnitResult]) -> tuple[str, int]:
     lines = [
         f"{store.path}: {counts.get('done', 0)} units extracted now, {len(failed)} failed; "
         f"{committed} of {len(store.units())} units committed in the store"
-        + (f"; {sum(r.samples for r in done)} windows in {secs:.1f} s ({enc / secs:.0%} inside encoder forwards)" if secs > 0 else "")
+        + (
+            f"; {sum(r.samples for r in done)} windows in {secs:.1f} s ({enc / secs:.0%} inside encoder forwards)"
+            if secs > 0
+            else ""
+        )
     ]
     lines += [f"  FAILED {r.reason}" for r in failed]
     return "\n".join(lines), len(failed)

@@ -46,10 +46,14 @@ def _check_episode(episode: Episode) -> None:
     if len(episode.action) != n:
         raise DatasetError(where, episode.index, "action", f"{len(episode.action)} actions for {n} states")
     if len(episode.timestamp) != n:
-        raise DatasetError(where, episode.index, "timestamp", f"{len(episode.timestamp)} timestamps for {n} states")
+        raise DatasetError(
+            where, episode.index, "timestamp", f"{len(episode.timestamp)} timestamps for {n} states"
+        )
     for view, frames in episode.frames.items():
         if len(frames) != n:
-            raise DatasetError(where, episode.index, f"observation.images.{view}", f"{len(frames)} frames for {n} states")
+            raise DatasetError(
+                where, episode.index, f"observation.images.{view}", f"{len(frames)} frames for {n} states"
+            )
     for field, x in (("observation.state", episode.state), ("action", episode.action)):
         bad = ~np.isfinite(x)
         if bad.any():
@@ -115,7 +119,9 @@ def extract_episode_features(
     encode_s = 0.0
     for lo in range(0, len(anchor), batch_size):
         idx = windows[lo : lo + batch_size]  # [B, T]
-        clip = torch.from_numpy(np.ascontiguousarray(frames[idx].transpose(0, 2, 1, 3, 4, 5)))  # [B, V, T, H, W, 3]
+        clip = torch.from_numpy(
+            np.ascontiguousarray(frames[idx].transpose(0, 2, 1, 3, 4, 5))
+        )  # [B, V, T, H, W, 3]
         for enc in encoders:
             t0 = time.perf_counter()
             out = enc.encode(clip)  # [B, N, d_E]
@@ -123,7 +129,9 @@ def extract_episode_features(
             _check_finite(out, episode, enc.name, int(anchor[lo]))
             outputs[enc.name].append(to_stored(out))
         if vlm is not None:
-            current = torch.from_numpy(np.ascontiguousarray(frames[anchor[lo : lo + batch_size]]))  # [B, V, H, W, 3]
+            current = torch.from_numpy(
+                np.ascontiguousarray(frames[anchor[lo : lo + batch_size]])
+            )  # [B, V, H, W, 3]
             t0 = time.perf_counter()
             emb, mask = vlm.encode(current, [episode.task] * len(current))  # [B, S, D], [B, S]
             encode_s += time.perf_counter() - t0

@@ -11,7 +11,8 @@ coordinate the same way:
     _ledger/failed/<unit>.json      why the unit's last attempt failed
 
 Claiming is an exclusive create (`O_CREAT | O_EXCL`) of generation 0; taking over a lease that
-was not renewed for `timeout_s` is an exclusive create of generation N+1, so exactly one of
+was not renewed for `timeout_s` (or whose holder on this host has died) is an exclusive create
+of generation N+1, so exactly one of
 several contenders wins either way. A holder that finds a higher generation than its own has
 lost the unit and must not commit it.
 """
@@ -122,7 +123,12 @@ class Ledger:
             fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
         except FileExistsError:
             return None
-        info = {"host": socket.gethostname(), "pid": os.getpid(), "time": time.time(), "generation": generation}
+        info = {
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+            "time": time.time(),
+            "generation": generation,
+        }
         with os.fdopen(fd, "w") as f:
             json.dump(info, f)
         return Lease(self, unit, generation, path)
@@ -144,9 +150,26 @@ class Ledger:
             age = time.time() - os.stat(self.root / "leases" / unit / f"g{top:06d}.json").st_mtime
         except FileNotFoundError:
             return self.claim(unit) if self._generations(unit) != gens else None
-        if age < self.timeout_s:
+        if age < self.timeout_s and not self._holder_is_dead(unit, top):
             return None
         return self._create(unit, top + 1)
+
+    def _holder_is_dead(self, unit: str, generation: int) -> bool:
+        """True if the lease was taken on this host by a process that no longer exists (a killed
+        run on this machine is taken over at once instead of after `timeout_s`)."""
+        try:
+            info = read_json(self.root / "leases" / unit / f"g{generation:06d}.json")
+        except (FileNotFoundError, json.JSONDecodeError):
+            return False
+        if info.get("host") != socket.gethostname():
+            return False
+        try:
+            os.kill(int(info["pid"]), 0)
+        except ProcessLookupError:
+            return True
+        except (PermissionError, KeyError, ValueError):
+            return False
+        return False
 
     def lease_info(self, unit: str) -> dict[str, Any] | None:
         gens = self._generations(unit)
@@ -158,7 +181,7 @@ class Ledger:
             info["age_s"] = time.time() - os.stat(path).st_mtime
         except (FileNotFoundError, json.JSONDecodeError):
             return None
-        info["stale"] = info["age_s"] >= self.timeout_s
+        info["stale"] = info["age_s"] >= self.timeout_s or self._holder_is_dead(unit, gens[-1])
         return info
 
     def claimed(self) -> dict[str, dict[str, Any]]:
@@ -183,7 +206,13 @@ class Ledger:
         (self.root / "failed" / f"{unit}.json").unlink(missing_ok=True)
 
     def mark_failed(self, unit: str, reason: str) -> None:
-        info = {"unit": unit, "reason": reason, "host": socket.gethostname(), "pid": os.getpid(), "time": time.time()}
+        info = {
+            "unit": unit,
+            "reason": reason,
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+            "time": time.time(),
+        }
         write_json_atomic(self.root / "failed" / f"{unit}.json", info)
 
     def _read_all(self, sub: str) -> dict[str, dict[str, Any]]:

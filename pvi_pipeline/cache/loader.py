@@ -154,7 +154,9 @@ class CacheLoader:
         sizes = np.array([s.size for s in self.sources], dtype=np.float64)
         w = sizes if weights is None else np.asarray(weights, dtype=np.float64)
         if w.shape != sizes.shape or (w < 0).any() or w.sum() <= 0:
-            raise UserError(f"CacheLoader: weights {weights} must be {len(paths)} non-negative numbers, not all 0")
+            raise UserError(
+                f"CacheLoader: weights {weights} must be {len(paths)} non-negative numbers, not all 0"
+            )
         self.weights = w / w.sum()
         self.num_workers = max(1, num_workers)
         self.prefetch = max(0, prefetch)
@@ -238,7 +240,9 @@ class CacheLoader:
             return
         if self._pool is None:
             self._pool = ThreadPoolExecutor(self.num_workers, thread_name_prefix="cache-reader")
-        self._pending[batch] = [self._pool.submit(self.sources[c].read_large, i) for c, i in self.samples(batch)]
+        self._pending[batch] = [
+            self._pool.submit(self.sources[c].read_large, i) for c, i in self.samples(batch)
+        ]
 
     def _assemble(self, batch: int, large: list[dict[str, np.ndarray]]) -> dict[str, Any]:
         import torch
@@ -308,7 +312,9 @@ class CacheLoader:
                     "resume with the same caches and settings"
                 )
         if not np.allclose(state["weights"], mine["weights"]):
-            raise UserError(f"CacheLoader.load_state_dict: mixture weights were {state['weights']}, now {mine['weights']}")
+            raise UserError(
+                f"CacheLoader.load_state_dict: mixture weights were {state['weights']}, now {mine['weights']}"
+            )
         for futures in self._pending.values():
             for f in futures:
                 f.cancel()

@@ -56,7 +56,9 @@ def store_status(path: str | os.PathLike) -> str:
         rate = (len(times) - 1) / span if span > 0 else 0.0  # units per second over the run so far
         left = len(units) - len(committed) - len(bad)
         eta = left / rate if rate > 0 else float("inf")
-        lines.append(f"rate {rate * 60:.1f} units/min; ETA {eta / 60:.1f} min (last commit {time.time() - times[-1]:.0f} s ago)")
+        lines.append(
+            f"rate {rate * 60:.1f} units/min; ETA {eta / 60:.1f} min (last commit {time.time() - times[-1]:.0f} s ago)"
+        )
     for u in sorted(bad):
         lines.append(f"  failed {u}: {failed[u]['reason']}")
     for u in sorted(live):

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from pvi_pipeline.cache.ledger import LEDGER_DIR, Ledger, Lease
+from pvi_pipeline.cache.ledger import LEDGER_DIR, Lease, Ledger
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas.cache import SCHEMA_VERSION, CacheLayout, FeatureSpec, UnitSpec
 
@@ -143,7 +143,9 @@ class CacheStore:
 
         path = Path(path)
         if not (path / "zarr.json").exists():
-            raise UserError(f"{path}: not a feature cache (no zarr.json). Create it with `pvi-pipeline extract`.")
+            raise UserError(
+                f"{path}: not a feature cache (no zarr.json). Create it with `pvi-pipeline extract`."
+            )
         attrs = dict(zarr.open_group(str(path), mode="r").attrs)
         version = attrs.get("schema_version")
         if version != SCHEMA_VERSION or "fingerprint" not in attrs:
@@ -235,7 +237,9 @@ class CacheStore:
         specs = self.layout.features
         missing = set(specs) - set(arrays)
         if missing or set(arrays) - set(specs):
-            raise ValueError(f"unit {unit.id}: features {sorted(arrays)} do not match the store's {sorted(specs)}")
+            raise ValueError(
+                f"unit {unit.id}: features {sorted(arrays)} do not match the store's {sorted(specs)}"
+            )
         for name, spec in specs.items():
             a = arrays[name]
             want = (unit.num_samples, *spec.shape)
@@ -301,9 +305,7 @@ class CacheStore:
     def rebuild_manifest(self):
         """Regenerate manifest.parquet from the done markers (never appended; §4.7)."""
         order = {u.id: i for i, u in enumerate(self.units())}
-        markers = [
-            m for uid, m in self.ledger.done().items() if uid in order and self.is_committed(uid)
-        ]
+        markers = [m for uid, m in self.ledger.done().items() if uid in order and self.is_committed(uid)]
         markers.sort(key=lambda m: order[m["unit"]])
         return _write_manifest(self.path, markers)
 
@@ -333,7 +335,9 @@ def _write_manifest(root: Path, markers: list[dict[str, Any]]):
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    cols: dict[str, list] = {k: [] for k in ("unit", "dataset_index", "episode_index", "frame_index", "task_index", "sample")}
+    cols: dict[str, list] = {
+        k: [] for k in ("unit", "dataset_index", "episode_index", "frame_index", "task_index", "sample")
+    }
     for m in markers:
         n = m["num_samples"]
         cols["unit"] += [m["unit"]] * n
@@ -365,5 +369,10 @@ def feature_spec_for(name: str, shape: tuple[int, ...], logical_dtype: str, sour
     data arrays (state, action, masks, indices: bytes per sample) one shard per episode."""
     stored = "uint16" if logical_dtype == "bfloat16" else logical_dtype
     return FeatureSpec(
-        name=name, shape=list(shape), dtype=stored, logical_dtype=logical_dtype, large=source != "data", source=source
+        name=name,
+        shape=list(shape),
+        dtype=stored,
+        logical_dtype=logical_dtype,
+        large=source != "data",
+        source=source,
     )

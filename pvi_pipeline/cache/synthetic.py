@@ -36,7 +36,11 @@ def synthetic_layout(
     for n, (shape, dt) in small.items():
         features[n] = feature_spec_for(n, shape, dt, "data")
     return CacheLayout(
-        datasets=[DatasetRef(root="synthetic", identity=identity, fps=50.0, num_episodes=num_episodes, tasks={0: "t"})],
+        datasets=[
+            DatasetRef(
+                root="synthetic", identity=identity, fps=50.0, num_episodes=num_episodes, tasks={0: "t"}
+            )
+        ],
         encoders={n: {"name": n, "identity": f"synthetic-{n}"} for n in aux},
         vlm={"name": "vlm", "identity": "synthetic-vlm"},
         window={"num_frames": 2, "sample_fps": 4.0, "action_horizon": ACTION_HORIZON},

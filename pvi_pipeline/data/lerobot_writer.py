@@ -10,10 +10,15 @@ writer gives each episode its own data file and its own mp4 per camera (`file-<e
 3. `finalize()` rebuilds `meta/info.json`, `meta/tasks.parquet`, `meta/episodes/...parquet`,
    `meta/stats.json` and `meta/pvi_seeds.json` from the commit records only.
 
-A run killed mid-episode leaves at most stray files without a commit record; reopening the
-writer (same root, same schema) continues at the next episode index and overwrites them, so no
-episode is ever duplicated or half-visible. `finalize()` runs on context exit even after an
-exception, so an interrupted dataset is still loadable with the episodes it has.
+A run killed mid-episode leaves at most stray files without a commit record; the writer deletes
+them when it opens and when it finalizes (LeRobot globs every file under data/ and videos/), and
+reopening it (same root, same schema) continues at the next episode index, so no episode is ever
+duplicated or half-visible. `finalize()` runs on context exit even after an exception, so an
+interrupted dataset is still loadable with the episodes it has. A lock file
+(`meta/pvi_writer.lock`, flock) keeps a second process from writing the same folder.
+
+The real lerobot 0.4.4 `LeRobotDataset(repo_id, root=...)` loads this layout
+(bench/bench_lerobot_compat.py): state/action bit-exact, frames equal to a PyAV decode.
 """
 
 from __future__ import annotations
@@ -93,22 +98,32 @@ class LeRobotWriter:
         if h % 2 or w % 2:
             raise UserError(f"{self.root}: image size must be even for yuv420p video, got {h}x{w}")
         self._lock = self._acquire_lock()
-        self._records = self._load_commits()
+        try:
+            self._records = self._load_commits()
+            self._check_can_continue(resume)
+        except BaseException:
+            self._lock.close()
+            raise
         self._remove_uncommitted()
+        fmt.write_json_atomic(self.root / fmt.WRITER_FILE, schema.to_dict())
+
+    def _check_can_continue(self, resume: bool) -> None:
         schema_path = self.root / fmt.WRITER_FILE
+        if not self._records and (self.root / "meta" / "info.json").exists():
+            # A dataset from another writer (e.g. lerobot itself): its files have no commit records.
+            raise UserError(f"{self.root}: is a dataset not written by LeRobotWriter; refusing to modify it")
         if self._records and not resume:
             raise UserError(
                 f"{self.root}: holds {len(self._records)} committed episodes; pass resume=True to continue it "
                 "or choose an empty folder"
             )
-        if schema_path.exists():
+        if self._records and schema_path.exists():
             saved = json.loads(schema_path.read_text())
-            if saved != schema.to_dict() and self._records:
+            if saved != self.schema.to_dict():
                 raise UserError(
                     f"{schema_path}: dataset was written with a different schema; refusing to mix. "
-                    f"saved={saved} requested={schema.to_dict()}"
+                    f"saved={saved} requested={self.schema.to_dict()}"
                 )
-        fmt.write_json_atomic(schema_path, schema.to_dict())
 
     # ---------------------------------------------------------------- committed state
     def _acquire_lock(self):
@@ -117,7 +132,7 @@ class LeRobotWriter:
 
         path = self.root / fmt.WRITER_FILE.replace(".json", ".lock")
         path.parent.mkdir(parents=True, exist_ok=True)
-        handle = open(path, "w")  # noqa: SIM115 - held open for the writer's lifetime
+        handle = open(path, "w")  # held open for the writer's lifetime
         try:
             fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError as err:

@@ -23,7 +23,9 @@ _EXECUTION_FIELDS = {"workers", "scheduler", "episodes", "progress"}
 class EvalConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    out: str = Field(description="output folder (eval_config.json, rollouts.parquet, eval_info.json, videos/)")
+    out: str = Field(
+        description="output folder (eval_config.json, rollouts.parquet, eval_info.json, videos/)"
+    )
     tasks: list[str] = Field(min_length=1, description="sim task names (pvi_pipeline.sim.list_tasks())")
     run: str | None = Field(None, description="trained run directory (checkpoint + its base)")
     policy: Literal["run", "expert", "zero", "random"] = Field(
@@ -31,7 +33,9 @@ class EvalConfig(BaseModel):
     )
     episodes: int = Field(10, ge=1, description="rollouts per task")
     seed: int = Field(0, ge=0, description="eval seed; rollout i uses seed EVAL_SEED_BASE + seed + i")
-    max_steps: int | None = Field(None, ge=1, description="cap on env steps per rollout (default: the task's)")
+    max_steps: int | None = Field(
+        None, ge=1, description="cap on env steps per rollout (default: the task's)"
+    )
     action_steps: int = Field(DEFAULT_ACTION_STEPS, ge=1, description="actions executed per predicted chunk")
     sample_steps: int = Field(4, ge=1, description="Euler steps K of the flow-matching sampler")
     image_size: tuple[int, int] | None = Field(
@@ -70,7 +74,8 @@ def save_or_check_config(cfg: EvalConfig, extra: dict) -> None:
         old = json.loads(path.read_text())
         old_cfg = old.get("config", {})
         diff = sorted(
-            k for k in set(old_cfg) | set(new["config"])
+            k
+            for k in set(old_cfg) | set(new["config"])
             if k not in _EXECUTION_FIELDS and old_cfg.get(k) != new["config"].get(k)
         )
         if diff:

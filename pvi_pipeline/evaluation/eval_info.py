@@ -73,7 +73,9 @@ def build_eval_info(table: pa.Table, task_groups: dict[str, str], eval_s: float)
     overall = _summary(rows)
     overall["eval_s"] = eval_s
     overall["eval_ep_s"] = eval_s / len(rows) if rows else float("nan")
-    aggregated = {k: overall[k] for k in ("avg_sum_reward", "avg_max_reward", "pc_success", "eval_s", "eval_ep_s")}
+    aggregated = {
+        k: overall[k] for k in ("avg_sum_reward", "avg_max_reward", "pc_success", "eval_s", "eval_ep_s")
+    }
     return {
         "per_episode": per_episode,
         "aggregated": aggregated,

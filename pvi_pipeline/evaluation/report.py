@@ -69,8 +69,13 @@ def load_eval_dir(path: str | Path) -> EvalSummary:
         res.successes += int(r["success"])
         res.n += 1
     run = saved.get("run") or saved.get("config", {}).get("run")
-    return EvalSummary(label=path.name, path=path, method=saved.get("method", "?"),
-                       run=Path(run) if run else None, tasks=tasks)
+    return EvalSummary(
+        label=path.name,
+        path=path,
+        method=saved.get("method", "?"),
+        run=Path(run) if run else None,
+        tasks=tasks,
+    )
 
 
 def _fmt_pc(x: float) -> str:
@@ -115,15 +120,21 @@ def param_table(evals: list[EvalSummary]) -> str:
         return "_No trained runs among the evals (sanity policies only)._"
     from pvi_pipeline.models.params import ROWS
 
-    lines = ["| Quantity | " + " | ".join(f"{label} (trainable \\| total)" for label in columns) + " |",
-             "|" + "---|" * (len(columns) + 1)]
+    lines = [
+        "| Quantity | " + " | ".join(f"{label} (trainable \\| total)" for label in columns) + " |",
+        "|" + "---|" * (len(columns) + 1),
+    ]
     for row in (*ROWS, "Total model"):
         cells = []
         for bd in columns.values():
             r = bd["total"] if row == "Total model" else bd["rows"][row]
             cells.append(f"{_fmt_count(r['trainable'])} \\| {_fmt_count(r['total'])}")
         lines.append(f"| {row} | " + " | ".join(cells) + " |")
-    lines.append("| Trainable ratio | " + " | ".join(f"{100 * bd['trainable_ratio']:.2f}%" for bd in columns.values()) + " |")
+    lines.append(
+        "| Trainable ratio | "
+        + " | ".join(f"{100 * bd['trainable_ratio']:.2f}%" for bd in columns.values())
+        + " |"
+    )
     return "\n".join(lines)
 
 
@@ -150,15 +161,24 @@ def run_param_breakdown(run_dir: Path) -> dict:
     train = record.get("train", {})
     cfg = ActionHeadConfig(**record["head"])
     vlm_params = int(record.get("vlm", {}).get("num_params", 0))
-    aux_params = {n: int(s.get("num_params", 0)) for n, s in record.get("encoders", {}).items()
-                  if n in (record.get("aux") or [])}
+    aux_params = {
+        n: int(s.get("num_params", 0))
+        for n, s in record.get("encoders", {}).items()
+        if n in (record.get("aux") or [])
+    }
     if train.get("method") == "base":  # the head trained from scratch: every parameter trains
         with torch.device("meta"):
             head = FlowMatchingActionHead(cfg)
         return param_breakdown(head, vlm_params=vlm_params)
-    return param_breakdown(cfg, method=train["method"], aux_dims=record.get("aux_dims") or {},
-                           vlm_params=vlm_params, aux_params=aux_params,
-                           zero_init=train.get("zero_init", True), freeze_projector=train.get("freeze_projector", False))
+    return param_breakdown(
+        cfg,
+        method=train["method"],
+        aux_dims=record.get("aux_dims") or {},
+        vlm_params=vlm_params,
+        aux_params=aux_params,
+        zero_init=train.get("zero_init", True),
+        freeze_projector=train.get("freeze_projector", False),
+    )
 
 
 def plot_success(evals: list[EvalSummary], path: Path) -> Path:
@@ -178,8 +198,20 @@ def plot_success(evals: list[EvalSummary], path: Path) -> Path:
         ci = np.array([e.tasks[t].ci95 if t in e.tasks else (np.nan, np.nan) for t in tasks])
         err = np.abs(np.stack([pc - ci[:, 0], ci[:, 1] - pc]))
         ax.bar(x + (i - (len(evals) - 1) / 2) * width, pc, width, yerr=err, capsize=3, label=e.label)
-    ax.set_xticks(x, [t + ("" if all(e.tasks.get(t, TaskResult(0, 0, True)).in_training_tasks for e in evals)
-                           else f" {UNSEEN_MARK}") for t in tasks], rotation=20, ha="right")
+    ax.set_xticks(
+        x,
+        [
+            t
+            + (
+                ""
+                if all(e.tasks.get(t, TaskResult(0, 0, True)).in_training_tasks for e in evals)
+                else f" {UNSEEN_MARK}"
+            )
+            for t in tasks
+        ],
+        rotation=20,
+        ha="right",
+    )
     ax.set_ylim(0, 105)
     ax.set_ylabel("success (%)  [Wilson 95% CI]")
     ax.legend(fontsize=8)
@@ -257,14 +289,34 @@ def build_report(eval_dirs: list[str | Path], out: str | Path, baseline: str | N
         "",
         "## Sources",
         "",
-        *[f"- {e.label}: `{e.path}` (method {e.method}" + (f", run `{e.run}`)" if e.run else ")") for e in evals],
+        *[
+            f"- {e.label}: `{e.path}` (method {e.method}" + (f", run `{e.run}`)" if e.run else ")")
+            for e in evals
+        ],
         "",
     ]
     report = out / "report.md"
     report.write_text("\n".join(parts))
-    (out / "report.json").write_text(json.dumps(
-        {e.label: {"method": e.method, "average": e.average,
-                   "tasks": {t: {"successes": r.successes, "n": r.n, "pc_success": r.pc, "ci95": r.ci95,
-                                 "in_training_tasks": r.in_training_tasks} for t, r in e.tasks.items()}}
-         for e in evals}, indent=2))
+    (out / "report.json").write_text(
+        json.dumps(
+            {
+                e.label: {
+                    "method": e.method,
+                    "average": e.average,
+                    "tasks": {
+                        t: {
+                            "successes": r.successes,
+                            "n": r.n,
+                            "pc_success": r.pc,
+                            "ci95": r.ci95,
+                            "in_training_tasks": r.in_training_tasks,
+                        }
+                        for t, r in e.tasks.items()
+                    },
+                }
+                for e in evals
+            },
+            indent=2,
+        )
+    )
     return report

@@ -99,7 +99,9 @@ def read_parts(out_dir: str | Path) -> list[RolloutRecord]:
         try:
             rows = pq.read_table(f, schema=SCHEMA).to_pylist()
         except (pa.ArrowInvalid, OSError) as err:
-            raise UserError(f"{f}: unreadable rollout part ({err}); delete it to re-run that rollout") from err
+            raise UserError(
+                f"{f}: unreadable rollout part ({err}); delete it to re-run that rollout"
+            ) from err
         records.extend(RolloutRecord(**row) for row in rows)
     return records
 

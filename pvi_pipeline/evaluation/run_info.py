@@ -24,7 +24,9 @@ class RunInfo:
 def read_run_record(run_dir: str | Path) -> dict:
     path = Path(run_dir) / "config.json"
     if not path.is_file():
-        raise UserError(f"{path}: not a run directory (no config.json); pass a `pvi-pipeline train --out` folder")
+        raise UserError(
+            f"{path}: not a run directory (no config.json); pass a `pvi-pipeline train --out` folder"
+        )
     try:
         return json.loads(path.read_text())
     except json.JSONDecodeError as err:

@@ -139,7 +139,11 @@ def execute_unit(cfg_json: str, facts_json: str, unit: RolloutUnit) -> rollouts_
     result = run_rollout(env, state.policy, task, unit.seed, max_steps, record=unit.record_video)
     video = ""
     if unit.record_video:
-        rel = Path("videos") / f"{facts['task_groups'][unit.task]}_{unit.task}" / f"eval_episode_{unit.episode_ix}.mp4"
+        rel = (
+            Path("videos")
+            / f"{facts['task_groups'][unit.task]}_{unit.task}"
+            / f"eval_episode_{unit.episode_ix}.mp4"
+        )
         path = Path(cfg.out) / rel
         tmp = path.with_name(f".{path.stem}.tmp.mp4")
         write_video(tmp, mark_outcome(result.frames, result.success), fps=env.fps)

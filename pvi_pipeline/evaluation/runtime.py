@@ -125,11 +125,24 @@ class RunPolicy:
 
     needs_images = True
 
-    def __init__(self, policy, stats: dict, window_spec, encoders: list, vlm, *, action_steps: int,
-                 sample_steps: int, name: str = "run", device: str = "cpu"):
+    def __init__(
+        self,
+        policy,
+        stats: dict,
+        window_spec,
+        encoders: list,
+        vlm,
+        *,
+        action_steps: int,
+        sample_steps: int,
+        name: str = "run",
+        device: str = "cpu",
+    ):
         horizon = window_spec.action_horizon
         if not 1 <= action_steps <= horizon:
-            raise UserError(f"--action-steps {action_steps}: must be between 1 and the action horizon {horizon}")
+            raise UserError(
+                f"--action-steps {action_steps}: must be between 1 and the action horizon {horizon}"
+            )
         self.policy, self.stats, self.window = policy, stats, window_spec
         self.encoders, self.vlm = encoders, vlm
         self.action_steps, self.sample_steps = action_steps, sample_steps
@@ -145,11 +158,22 @@ class RunPolicy:
         aux = list(run.config.get("aux") or run.encoders)
         encoders = [_load_encoder_from_spec(run.encoders[name], device) for name in aux]
         vlm = _load_vlm_from_spec(run.vlm, device) if run.vlm else None
-        return cls(run.policy, run.stats, WindowSpec.from_dict(run.window), encoders, vlm,
-                   action_steps=action_steps, sample_steps=sample_steps, name=Path(run_dir).name, device=device)
+        return cls(
+            run.policy,
+            run.stats,
+            WindowSpec.from_dict(run.window),
+            encoders,
+            vlm,
+            action_steps=action_steps,
+            sample_steps=sample_steps,
+            name=Path(run_dir).name,
+            device=device,
+        )
 
     def reset(self, env, task, seed: int) -> None:
-        self.history = FrameHistory(fps=env.fps, lookback_s=(self.window.num_frames - 1) / self.window.sample_fps)
+        self.history = FrameHistory(
+            fps=env.fps, lookback_s=(self.window.num_frames - 1) / self.window.sample_fps
+        )
         self.queue: list[np.ndarray] = []
         # The sampler's noise is seeded by the rollout seed: a rollout is the same on any worker.
         self.generator = torch.Generator(device=self.device).manual_seed(int(seed))
@@ -184,7 +208,9 @@ class RunPolicy:
         from pvi_pipeline.data.stats import unnormalize
 
         start = time.perf_counter()
-        chunk = self.policy.sample(self.batch(obs, t), steps=self.sample_steps, generator=self.generator)  # [1, H, A]
+        chunk = self.policy.sample(
+            self.batch(obs, t), steps=self.sample_steps, generator=self.generator
+        )  # [1, H, A]
         actions = unnormalize(chunk[0].float().cpu().numpy(), self.stats["action"])
         self.plan_s.append(time.perf_counter() - start)
         return np.asarray(actions[: self.action_steps], dtype=np.float32)

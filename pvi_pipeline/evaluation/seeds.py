@@ -25,7 +25,9 @@ def rollout_seeds(seed: int, episodes: int) -> list[int]:
         raise UserError(f"--seed and --episodes must be >= 0, got seed={seed} episodes={episodes}")
     seeds = [EVAL_SEED_BASE + seed + i for i in range(episodes)]
     if seeds and seeds[-1] > _SEED_LIMIT:
-        raise UserError(f"--seed {seed} with --episodes {episodes} passes the int32 seed limit; use a smaller --seed")
+        raise UserError(
+            f"--seed {seed} with --episodes {episodes} passes the int32 seed limit; use a smaller --seed"
+        )
     return seeds
 
 

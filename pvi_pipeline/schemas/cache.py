@@ -19,9 +19,6 @@ from pydantic import BaseModel, ConfigDict, Field
 SCHEMA_VERSION = 1
 
 
-
-
-
 # Names of the small per-sample arrays every store has (besides encoder and VLM features).
 SMALL_FEATURES = (
     "state",

@@ -29,19 +29,33 @@ def _image_size(text: str | None) -> tuple[int, int] | None:
 
 
 def command(
-    out: Path = typer.Option(..., "--out", help="Output folder (created; re-run the same command to resume)."),
-    task: str = typer.Option(..., "--task", help="Sim task name(s), comma separated (see pvi_pipeline.sim.list_tasks)."),
+    out: Path = typer.Option(
+        ..., "--out", help="Output folder (created; re-run the same command to resume)."
+    ),
+    task: str = typer.Option(
+        ..., "--task", help="Sim task name(s), comma separated (see pvi_pipeline.sim.list_tasks)."
+    ),
     run: Path = typer.Option(None, "--run", help="Trained run directory (`pvi-pipeline train --out`)."),
-    policy: str = typer.Option(None, "--policy", help="Sanity policy instead of --run: expert, zero or random."),
+    policy: str = typer.Option(
+        None, "--policy", help="Sanity policy instead of --run: expert, zero or random."
+    ),
     episodes: int = typer.Option(10, "--episodes", help="Rollouts per task."),
-    seed: int = typer.Option(0, "--seed", help="Eval seed; rollout seeds start at 2**30 + seed (never a demo seed)."),
+    seed: int = typer.Option(
+        0, "--seed", help="Eval seed; rollout seeds start at 2**30 + seed (never a demo seed)."
+    ),
     workers: int = typer.Option(1, "--workers", help="Local worker processes."),
     scheduler: str = typer.Option(None, "--scheduler", help="Dask scheduler address (tcp://HOST:PORT)."),
-    max_steps: int = typer.Option(None, "--max-steps", help="Cap on env steps per rollout (default: the task's)."),
-    action_steps: int = typer.Option(None, "--action-steps", help="Actions executed per predicted chunk (default 8)."),
+    max_steps: int = typer.Option(
+        None, "--max-steps", help="Cap on env steps per rollout (default: the task's)."
+    ),
+    action_steps: int = typer.Option(
+        None, "--action-steps", help="Actions executed per predicted chunk (default 8)."
+    ),
     sample_steps: int = typer.Option(4, "--sample-steps", help="Euler steps of the flow-matching sampler."),
     videos: int = typer.Option(2, "--videos", help="Record mp4s of the first N rollouts of each task."),
-    image_size: str = typer.Option(None, "--image-size", help="Camera HxW (default: the training dataset's)."),
+    image_size: str = typer.Option(
+        None, "--image-size", help="Camera HxW (default: the training dataset's)."
+    ),
     device: str = typer.Option("cpu", "--device", help="Torch device of the policy."),
 ) -> None:
     """Evaluate a run (or the expert / zero / random sanity policy) in closed loop."""
@@ -74,5 +88,7 @@ def command(
         m = t["metrics"]
         lo, hi = m["pc_success_ci95"]
         label = result.eval_info["labels"][t["task_id"]]
-        typer.echo(f"{label}: {m['pc_success']:.1f}% [{lo:.0f}-{hi:.0f}] ({m['n_success']}/{m['n_episodes']})")
+        typer.echo(
+            f"{label}: {m['pc_success']:.1f}% [{lo:.0f}-{hi:.0f}] ({m['n_success']}/{m['n_episodes']})"
+        )
     typer.echo(f"overall: {result.eval_info['overall']['pc_success']:.1f}% -> {result.out}")

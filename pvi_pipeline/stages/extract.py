@@ -23,24 +23,56 @@ def command(
     dataset: list[Path] = typer.Option(..., "--dataset", help="LeRobot dataset folder (repeat for several)."),
     out: Path = typer.Option(..., "--out", help="The cache store to write (a .zarr folder)."),
     encoder: list[str] = typer.Option(
-        ["vjepa2-tiny"], "--encoder", help="Encoder preset (vjepa2-tiny, dinov2-tiny, vjepa2-vitg-384, dinov2-giant) or local HF folder; repeat for several."
+        ["vjepa2-tiny"],
+        "--encoder",
+        help="Encoder preset (vjepa2-tiny, dinov2-tiny, vjepa2-vitg-384, dinov2-giant) or local HF folder; repeat for several.",
     ),
-    vlm: str = typer.Option("vlm-tiny", "--vlm", help="VLM preset (vlm-tiny, vlm-groot-n1.5) or folder; 'none' stores no VLM embeddings."),
-    frames: int = typer.Option(8, "--frames", help="Frames per window T (sampled at 4 fps, ending at the anchor frame)."),
-    anchor_stride: int = typer.Option(1, "--anchor-stride", help="One sample every K frames (K-fold smaller cache)."),
-    pool: int = typer.Option(1, "--pool", help="Average-pool P x P spatial tokens (P^2-fold smaller encoder features)."),
-    last_tubelet_only: bool = typer.Option(False, "--last-tubelet-only", help="V-JEPA2: keep only the newest tubelet's tokens."),
+    vlm: str = typer.Option(
+        "vlm-tiny",
+        "--vlm",
+        help="VLM preset (vlm-tiny, vlm-groot-n1.5) or folder; 'none' stores no VLM embeddings.",
+    ),
+    frames: int = typer.Option(
+        8, "--frames", help="Frames per window T (sampled at 4 fps, ending at the anchor frame)."
+    ),
+    anchor_stride: int = typer.Option(
+        1, "--anchor-stride", help="One sample every K frames (K-fold smaller cache)."
+    ),
+    pool: int = typer.Option(
+        1, "--pool", help="Average-pool P x P spatial tokens (P^2-fold smaller encoder features)."
+    ),
+    last_tubelet_only: bool = typer.Option(
+        False, "--last-tubelet-only", help="V-JEPA2: keep only the newest tubelet's tokens."
+    ),
     workers: int = typer.Option(1, "--workers", help="Local worker processes (each loads the models once)."),
-    scheduler: str | None = typer.Option(None, "--scheduler", help="Address of a running Dask scheduler, tcp://HOST:PORT."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Delete a store made with other settings and start again."),
-    dry_run: bool = typer.Option(False, "--dry-run", help="Print units, samples, bytes and read bandwidth; write nothing."),
-    compress: bool = typer.Option(False, "--compress", help="Blosc-zstd level 1 + shuffle on large features (~1.2-1.8x smaller, slower reads)."),
-    lease_timeout: float = typer.Option(600.0, "--lease-timeout", help="Seconds after which an unrenewed unit claim is taken over."),
-    checkpoint_dir: Path | None = typer.Option(None, "--checkpoint-dir", help="Folder with real checkpoints (one sub-folder per preset)."),
+    scheduler: str | None = typer.Option(
+        None, "--scheduler", help="Address of a running Dask scheduler, tcp://HOST:PORT."
+    ),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Delete a store made with other settings and start again."
+    ),
+    dry_run: bool = typer.Option(
+        False, "--dry-run", help="Print units, samples, bytes and read bandwidth; write nothing."
+    ),
+    compress: bool = typer.Option(
+        False,
+        "--compress",
+        help="Blosc-zstd level 1 + shuffle on large features (~1.2-1.8x smaller, slower reads).",
+    ),
+    lease_timeout: float = typer.Option(
+        600.0, "--lease-timeout", help="Seconds after which an unrenewed unit claim is taken over."
+    ),
+    checkpoint_dir: Path | None = typer.Option(
+        None, "--checkpoint-dir", help="Folder with real checkpoints (one sub-folder per preset)."
+    ),
     device: str = typer.Option("cpu", "--device", help="Device for the encoders (cpu, cuda, cuda:1)."),
     batch_size: int = typer.Option(16, "--batch-size", help="Windows per encoder forward."),
-    threads: int | None = typer.Option(None, "--threads", help="Torch threads per worker (default: cores / workers)."),
-    samples_per_s: float = typer.Option(100.0, "--samples-per-s", help="Trainer speed for the dry-run bandwidth estimate."),
+    threads: int | None = typer.Option(
+        None, "--threads", help="Torch threads per worker (default: cores / workers)."
+    ),
+    samples_per_s: float = typer.Option(
+        100.0, "--samples-per-s", help="Trainer speed for the dry-run bandwidth estimate."
+    ),
 ) -> None:
     """Extract frozen encoder features of every episode into a Zarr cache (one work unit per episode)."""
     from pvi_pipeline.cache.extraction import ExtractJob
@@ -61,13 +93,28 @@ def command(
         batch_size=batch_size,
         torch_threads=threads,
     )
-    text, failed = run(job, workers=workers, scheduler=scheduler, overwrite=overwrite, dry_run=dry_run, samples_per_s=samples_per_s)
+    text, failed = run(
+        job,
+        workers=workers,
+        scheduler=scheduler,
+        overwrite=overwrite,
+        dry_run=dry_run,
+        samples_per_s=samples_per_s,
+    )
     typer.echo(text)
     if failed:
         raise typer.Exit(1)
 
 
-def run(job, workers: int = 1, scheduler=None, overwrite: bool = False, dry_run: bool = False, progress: bool = True, samples_per_s: float = 100.0) -> tuple[str, int]:
+def run(
+    job,
+    workers: int = 1,
+    scheduler=None,
+    overwrite: bool = False,
+    dry_run: bool = False,
+    progress: bool = True,
+    samples_per_s: float = 100.0,
+) -> tuple[str, int]:
     """Plan, create the store, run the units, rebuild the manifest. Returns (summary, failed units)."""
     from pvi_pipeline.cache import extraction as ex
     from pvi_pipeline.cache.ledger import write_json_atomic

@@ -15,9 +15,13 @@ import typer
 
 
 def command(
-    evals: list[Path] = typer.Argument(..., help="Eval folders (`pvi-pipeline eval --out`); names label the columns."),
+    evals: list[Path] = typer.Argument(
+        ..., help="Eval folders (`pvi-pipeline eval --out`); names label the columns."
+    ),
     out: Path = typer.Option(..., "--out", help="Report folder (report.md, success.png, loss.png)."),
-    baseline: str = typer.Option(None, "--baseline", help="Eval folder name the Δ row compares to (default: the first)."),
+    baseline: str = typer.Option(
+        None, "--baseline", help="Eval folder name the Δ row compares to (default: the first)."
+    ),
 ) -> None:
     """Compare evals: per-task success table with Wilson intervals, parameters and loss curves."""
     from pvi_pipeline.evaluation.report import build_report

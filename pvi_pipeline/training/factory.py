@@ -99,9 +99,8 @@ def load_groot_head(path: Path, head: torch.nn.Module) -> dict[str, torch.Tensor
     from pvi_pipeline.models import load_groot_action_head
 
     try:
-        result = load_groot_action_head(head, path)
-    except TypeError:
-        result = load_groot_action_head(path, head)
-    if isinstance(result, torch.nn.Module) and result is not head:
-        head.load_state_dict(result.state_dict())
+        loaded = load_groot_action_head(path, head.cfg)
+    except (ValueError, KeyError, RuntimeError) as err:
+        raise UserError(f"{path}: not an N1.5 action head matching {type(head).__name__}: {err}") from err
+    load_state_strict(head, loaded.state_dict(), path)
     return {k: v.detach().clone() for k, v in head.state_dict().items()}

@@ -176,7 +176,8 @@ def train_loop(
                     "data_wait": window_wait / max(window_time, 1e-9),
                     "elapsed_s": elapsed0 + time.perf_counter() - session_t0,
                 }
-                row.update({k: float(v) for k, v in (extra or {}).items() if _is_scalar(v)})
+                # the policy's own metrics are this rank's; the loss above is the global one
+                row.update({k: float(v) for k, v in (extra or {}).items() if k not in row and _is_scalar(v)})
                 log.log(row)
                 window_wait = window_time = 0.0
                 window_steps = 0

@@ -1,0 +1,143 @@
+"""CacheStore + Ledger: create-then-fill, commit protocol, leases, manifest, bad writes."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+import pytest
+
+from pvi_pipeline.cache.ledger import Ledger
+from pvi_pipeline.cache.store import CacheStore, LeaseLost
+from pvi_pipeline.cache.synthetic import (
+    make_synthetic_store,
+    synthetic_arrays,
+    synthetic_layout,
+    synthetic_units,
+)
+from pvi_pipeline.errors import UserError
+
+
+def _empty(tmp_path, **kw):
+    layout = synthetic_layout(**kw)
+    return CacheStore.create(
+        tmp_path / "s.zarr", layout, {"state": {}, "action": {}}, synthetic_units(3)
+    ), layout
+
+
+def test_layout_on_disk_is_plain_zarr(tmp_path):
+    import zarr
+
+    store = make_synthetic_store(tmp_path / "s.zarr", num_episodes=2)
+    root = zarr.open_group(str(store.path), mode="r")
+    assert root.attrs["fingerprint"] == store.fingerprint and root.attrs["schema_version"] == 1
+    arr = zarr.open_array(str(store.path / "vjepa2" / "ep_00_000001"), mode="r")
+    assert arr.dtype == np.uint16 and arr.attrs["logical_dtype"] == "bfloat16" and arr.chunks == (1, 12, 8)
+    files = sorted(os.listdir(store.path / "vjepa2" / "ep_00_000001"))
+    assert files == sorted(["zarr.json"] + [f"c.{i}.0.0" for i in range(8)])  # flat, one file per sample
+    assert os.listdir(store.path / "state" / "ep_00_000001") in (
+        ["c.0.0", "zarr.json"],
+        ["zarr.json", "c.0.0"],
+    )
+    assert store.manifest().num_rows == 5 + 8
+
+
+def test_bf16_bits_are_stored_not_cast(tmp_path):
+    import torch
+
+    store, layout = _empty(tmp_path)
+    unit = store.units()[0]
+    arrays = synthetic_arrays(layout, unit)
+    big = torch.full((unit.num_samples, 12, 8), 70000.0, dtype=torch.bfloat16)  # > fp16 max
+    arrays["vjepa2"] = big.view(torch.int16).numpy().view(np.uint16)
+    store.write_unit(unit, arrays)
+    back = store.read_unit(unit.id, ["vjepa2"])["vjepa2"]
+    assert torch.equal(torch.from_numpy(back.view(np.int16)).view(torch.bfloat16), big)
+
+
+def test_compressed_store_reads_the_same(tmp_path):
+    a = make_synthetic_store(tmp_path / "raw.zarr", num_episodes=1)
+    b = make_synthetic_store(tmp_path / "zstd.zarr", num_episodes=1, compress=True)
+    assert a.fingerprint != b.fingerprint
+    assert np.array_equal(a.read_unit("00_000000")["vjepa2"], b.read_unit("00_000000")["vjepa2"])
+    assert "blosc" in (b.path / "vjepa2" / "ep_00_000000" / "zarr.json").read_text()
+
+
+def test_reopen_same_fingerprint_refuse_other(tmp_path):
+    store, layout = _empty(tmp_path)
+    again = CacheStore.create(store.path, layout, {}, synthetic_units(3))
+    assert again.fingerprint == store.fingerprint
+    other = synthetic_layout(aux={"vjepa2": ((12, 8), "float32")})
+    with pytest.raises(UserError, match="other settings"):
+        CacheStore.create(store.path, other, {}, synthetic_units(3))
+    replaced = CacheStore.create(store.path, other, {}, synthetic_units(3), overwrite=True)
+    assert replaced.fingerprint == other.fingerprint()
+
+
+def test_wrong_shapes_are_rejected_and_nothing_is_published(tmp_path):
+    store, layout = _empty(tmp_path)
+    unit = store.units()[0]
+    arrays = synthetic_arrays(layout, unit)
+    arrays["state"] = arrays["state"][:, :7]
+    with pytest.raises(ValueError, match="feature state"):
+        store.write_unit(unit, arrays)
+    assert not store.is_committed(unit.id)
+    assert [e for e in os.listdir(store.path / "vjepa2") if e != "zarr.json"] == []
+
+
+def test_uncommitted_unit_is_invisible_and_cleared(tmp_path):
+    store, layout = _empty(tmp_path)
+    unit = store.units()[1]
+    store.write_unit(unit, synthetic_arrays(layout, unit))
+    store.ledger.done_path(unit.id).unlink()  # crash between rename and marker
+    (store.path / "vjepa2" / f".tmp-ep_{unit.id}-deadbeef").mkdir()  # and a torn temp folder
+    assert not store.is_committed(unit.id)
+    assert store.rebuild_manifest().num_rows == 0
+    store.clear_unit(unit.id)
+    assert [e for e in os.listdir(store.path / "vjepa2") if e != "zarr.json"] == []
+
+
+def test_lease_claim_takeover_and_lost_commit(tmp_path):
+    store, layout = _empty(tmp_path)
+    a = Ledger(store.path, timeout_s=0.5)
+    b = Ledger(store.path, timeout_s=0.5)
+    lease = a.claim("00_000000")
+    assert lease is not None and b.claim("00_000000") is None
+    lease.renew()
+    assert b.claim("00_000000") is None
+    old = time.time() - 5
+    os.utime(lease.path, (old, old))
+    taken = b.claim("00_000000")
+    assert taken is not None and taken.generation == 1 and not lease.is_current()
+    assert a.claim("00_000000") is None  # the new holder is fresh
+    unit = store.units()[0]
+    with pytest.raises(LeaseLost):
+        store.write_unit(unit, synthetic_arrays(layout, unit), lease=lease)
+    assert not store.is_committed(unit.id)
+    store.write_unit(unit, synthetic_arrays(layout, unit), lease=taken)
+    taken.release()
+    assert store.is_committed(unit.id) and a.claimed() == {}
+
+
+def test_exclusive_claim_under_contention(tmp_path):
+    from concurrent.futures import ThreadPoolExecutor
+
+    store, _ = _empty(tmp_path)
+    ledgers = [Ledger(store.path) for _ in range(8)]
+    with ThreadPoolExecutor(8) as pool:
+        got = list(pool.map(lambda lg: lg.claim("00_000002"), ledgers))
+    assert sum(g is not None for g in got) == 1
+
+
+def test_failed_marker_and_status(tmp_path):
+    from pvi_pipeline.cache.status import store_status
+
+    store, layout = _empty(tmp_path)
+    u0 = store.units()[0]
+    store.write_unit(u0, synthetic_arrays(layout, u0))
+    store.ledger.mark_failed("00_000001", "episode 1, file x.mp4, field observation.images.cam_high: corrupt")
+    held = store.ledger.claim("00_000002")
+    text = store_status(store.path)
+    assert "1 done, 1 claimed, 1 failed, 0 pending" in text and "x.mp4" in text
+    held.release()
