@@ -1,5 +1,6 @@
-"""`train` on a real cache extracted from a small LeRobot dataset: learning, kill + exact resume,
-data parallel, load_run, status, and the clear errors."""
+"""`train` on a real cache extracted from a small LeRobot dataset: a run that loads back, kill +
+exact resume, pre-emption, a finished run re-invoked, data parallel (slow), learning (slow), and
+the clear errors."""
 
 from __future__ import annotations
 
@@ -25,13 +26,12 @@ from pvi_pipeline.training.session import train
 from pvi_pipeline.training.status import run_status
 
 sys.path.insert(0, str(Path(__file__).parent))
-from train_helpers import entry_cmd, extract_cache, write_learnable_dataset  # noqa: E402
+from train_helpers import entry_cmd, shared_base_run, shared_cache  # noqa: E402
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def demo_cache(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("demo")
-    return extract_cache(write_learnable_dataset(root / "ds"), root / "cache.zarr")
+    return shared_cache(tmp_path_factory)
 
 
 def _cfg(cache, out, **kw) -> TrainConfig:
@@ -39,12 +39,13 @@ def _cfg(cache, out, **kw) -> TrainConfig:
         caches=[str(cache)],
         method="base",
         out=str(out),
-        steps=24,
-        batch_size=8,
+        steps=6,
+        batch_size=4,
         lr=2e-3,
-        checkpoint_every=4,
+        checkpoint_every=3,
         log_every=1,
         seed=3,
+        torch_threads=1,
     )
     return TrainConfig(**(base | kw))
 
@@ -53,103 +54,88 @@ def _weights(run_dir: Path) -> dict[str, torch.Tensor]:
     return last_checkpoint(run_dir / "checkpoints").load_weights()
 
 
-def test_base_run_drives_loss_down_and_loads(demo_cache, tmp_path):
+def _cli(*args: str) -> list[str]:
+    return [str(a) for a in args]
+
+
+def test_base_run_writes_a_run_that_loads_back(demo_cache, tmp_path):
     out = tmp_path / "base"
-    res = train(
-        _cfg(demo_cache, out, steps=100, batch_size=16, dropout=0.0, checkpoint_every=100, log_every=10),
-        progress=False,
-    )
-    first, last = np.mean(res.losses[:10]), np.mean(res.losses[-10:])
-    print(f"base loss: first 10 steps {first:.3f} -> last 10 steps {last:.3f} ({last / first:.2f}x)")
-    assert last < 0.85 * first  # measured 0.74x at 100 steps (flow-matching loss, fresh noise each step)
+    res = train(_cfg(demo_cache, out), progress=False)
+    assert res.step == 6 and len(res.losses) == 6 and all(np.isfinite(res.losses))
     assert (out / "loss.png").stat().st_size > 0
     record = json.loads((out / "config.json").read_text())
     assert record["train"]["method"] == "base" and record["base"]["kind"] == "scratch"
+    assert record["torch_threads"] == 1
+    assert [r["step"] for r in read_metrics(out)] == list(range(1, 7))
     run = load_run(out)
-    assert not run.policy.training and run.step == 100
+    assert not run.policy.training and run.step == 6
     assert run.window["action_horizon"] == 16 and "state" in run.stats
+    trained = _weights(out)
+    assert all(torch.equal(trained[k], v) for k, v in run.policy.state_dict().items())
     from pvi_pipeline.cache import CacheLoader
 
-    batch = next(iter(CacheLoader([demo_cache], aux=[], batch_size=4, seed=0)))
+    loader = CacheLoader([demo_cache], aux=[], batch_size=2, seed=0)
+    batch = next(iter(loader))
+    loader.close()
     actions = run.policy.sample(batch, steps=4)
-    assert actions.shape == (4, 16, 14) and torch.isfinite(actions).all()
+    assert actions.shape == (2, 16, 14) and torch.isfinite(actions).all()
     text = run_status(out)
-    assert "method base" in text and "step 100/100" in text and "checkpoints 100" in text
+    assert "method base" in text and "step 6/6" in text and "checkpoints 3, 6" in text and "done" in text
 
 
 def test_sigkill_then_resume_equals_uninterrupted_run(demo_cache, tmp_path):
-    ref, cut = tmp_path / "ref", tmp_path / "cut"
-    common = [
-        "train",
-        "--cache",
-        str(demo_cache),
-        "--method",
-        "base",
-        "--steps",
-        "24",
-        "--batch-size",
-        "8",
-        "--lr",
-        "2e-3",
-        "--checkpoint-every",
-        "4",
-        "--log-every",
-        "1",
-        "--seed",
-        "3",
-    ]
-    full = subprocess.run(entry_cmd(*common, "--out", str(ref)), capture_output=True, text=True)
-    assert full.returncode == 0, full.stderr[-2000:]
+    """The reference runs here, in pytest; the killed run and its resume in fresh processes whose
+    thread settings differ: the trainer applies the recorded thread count, so all three agree bit
+    for bit."""
+    steps = 16
+    ref = tmp_path / "ref"
+    torch.set_num_threads(2)  # a caller's process-wide count must not leak into the run
+    try:
+        train(_cfg(demo_cache, ref, steps=steps), progress=False)
+        assert torch.get_num_threads() == 2  # ... and the run's count does not leak out
+    finally:
+        torch.set_num_threads(1)
 
-    kill_after = random.Random().randint(6, 18)
-    args = [*common, "--out", str(cut)]
-    proc = subprocess.Popen(entry_cmd(*args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    cut = tmp_path / "cut"
+    args = _cli(
+        "train", "--cache", demo_cache, "--method", "base", "--out", cut, "--steps", steps,
+        "--batch-size", 4, "--lr", "2e-3", "--checkpoint-every", 3, "--log-every", 1, "--seed", 3,
+    )  # fmt: skip
+    kill_after = random.Random().randint(4, 11)
+    proc = subprocess.Popen(
+        entry_cmd(*args, "--threads", "1"), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
         rows = read_metrics(cut)
         if rows and rows[-1]["step"] >= kill_after:
             proc.send_signal(signal.SIGKILL)
             break
-        time.sleep(0.02)
+        time.sleep(0.01)
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL, (
         f"run ended before the kill: {proc.stderr.read().decode()[-2000:]}"
     )
     killed_at = last_checkpoint(cut / "checkpoints").step
-    assert killed_at < 24
+    assert killed_at < steps
 
-    # the same command without --resume is refused; with it, the run continues
-    again = subprocess.run(entry_cmd(*args), capture_output=True, text=True)
-    assert again.returncode == 2 and "--resume" in again.stderr
-    done = subprocess.run(entry_cmd(*args, "--resume"), capture_output=True, text=True)
+    # no --threads and another $OMP_NUM_THREADS: the resume still uses the run's recorded count
+    env = os.environ | {"OMP_NUM_THREADS": "2"}
+    done = subprocess.run(entry_cmd(*args, "--resume"), capture_output=True, text=True, env=env)
     assert done.returncode == 0, done.stderr[-2000:]
 
-    ref_curve = [r["loss"] for r in read_metrics(ref)]
-    assert [r["step"] for r in read_metrics(cut)] == list(range(1, 25))
-    assert [r["loss"] for r in read_metrics(cut)] == ref_curve  # bit-identical loss curve
+    assert [r["step"] for r in read_metrics(cut)] == list(range(1, steps + 1))
+    assert [r["loss"] for r in read_metrics(cut)] == [r["loss"] for r in read_metrics(ref)]
     a, b = _weights(ref), _weights(cut)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_sigterm_saves_checkpoint_and_exits_cleanly(demo_cache, tmp_path):
     out = tmp_path / "term"
-    args = [
-        "train",
-        "--cache",
-        str(demo_cache),
-        "--method",
-        "base",
-        "--out",
-        str(out),
-        "--steps",
-        "1000",
-        "--batch-size",
-        "4",
-        "--checkpoint-every",
-        "1000",
-        "--log-every",
-        "1",
-    ]
+    args = _cli(
+        "train", "--cache", demo_cache, "--method", "base", "--out", out, "--steps", 1000,
+        "--batch-size", 2, "--checkpoint-every", 1000, "--log-every", 1, "--threads", 1,
+    )  # fmt: skip
     proc = subprocess.Popen(entry_cmd(*args), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while time.time() < deadline and not read_metrics(out):
@@ -162,35 +148,55 @@ def test_sigterm_saves_checkpoint_and_exits_cleanly(demo_cache, tmp_path):
     assert ck is not None and 1 <= ck.step < 1000
 
 
+def test_resume_of_a_finished_run_says_so_and_changes_nothing(demo_cache, tmp_path):
+    import typer
+    from typer.testing import CliRunner
+
+    from pvi_pipeline.stages.train import command
+
+    out = tmp_path / "fin"
+    train(_cfg(demo_cache, out, steps=3), progress=False)
+    files = sorted(p for p in out.rglob("*") if p.is_file())
+    stamps = {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in files}
+
+    app = typer.Typer()
+    app.command("train")(command)
+    app.command("noop")(lambda: None)
+    args = _cli(
+        "train", "--cache", demo_cache, "--method", "base", "--out", out, "--steps", 3, "--batch-size", 4,
+        "--lr", "2e-3", "--checkpoint-every", 3, "--log-every", 1, "--seed", 3, "--resume",
+    )  # fmt: skip
+    t0 = time.perf_counter()
+    res = CliRunner().invoke(app, args)
+    took = time.perf_counter() - t0
+    assert res.exit_code == 0, res.output
+    assert "already complete at step 3/3" in res.output
+    assert sorted(p for p in out.rglob("*") if p.is_file()) == files
+    assert all((p.stat().st_mtime_ns, p.read_bytes()) == stamps[p] for p in files)
+    print(f"--resume of a finished run: {took:.2f} s")
+    # asking for more steps is a different run: refused, not silently extended
+    with pytest.raises(UserError, match="steps: run 3 vs now 5"):
+        train(_cfg(demo_cache, out, steps=5), resume=True, progress=False)
+
+
+# ---- slow: data parallel, learning --------------------------------------------------------
+
+
 @pytest.mark.slow
 def test_two_process_data_parallel_matches_one_process(demo_cache, tmp_path):
-    common = [
-        "--cache",
-        str(demo_cache),
-        "--method",
-        "base",
-        "--steps",
-        "6",
-        "--batch-size",
-        "8",
-        "--checkpoint-every",
-        "6",
-        "--log-every",
-        "1",
-        "--dropout",
-        "0",
-    ]
+    common = _cli(
+        "--cache", demo_cache, "--method", "base", "--steps", 6, "--batch-size", 8,
+        "--checkpoint-every", 6, "--log-every", 1, "--dropout", 0, "--threads", 1,
+    )  # fmt: skip
     one = subprocess.run(
         entry_cmd("train", *common, "--out", str(tmp_path / "one")), capture_output=True, text=True
     )
     assert one.returncode == 0, one.stderr[-2000:]
     torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
-    env = os.environ | {"OMP_NUM_THREADS": "1"}
     two = subprocess.run(
         torchrun + [str(entry_cmd()[1]), "train", *common, "--out", str(tmp_path / "two")],
         capture_output=True,
         text=True,
-        env=env,
     )
     assert two.returncode == 0, two.stderr[-3000:]
     l1 = [r["loss"] for r in read_metrics(tmp_path / "one")]
@@ -201,12 +207,22 @@ def test_two_process_data_parallel_matches_one_process(demo_cache, tmp_path):
         torch.testing.assert_close(b[k], a[k], rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.slow
+def test_base_run_drives_loss_down(demo_cache, tmp_path):
+    res = train(
+        _cfg(demo_cache, tmp_path / "learn", steps=100, batch_size=16, dropout=0.0, checkpoint_every=100),
+        progress=False,
+    )
+    first, last = np.mean(res.losses[:10]), np.mean(res.losses[-10:])
+    print(f"base loss: first 10 steps {first:.3f} -> last 10 steps {last:.3f} ({last / first:.2f}x)")
+    assert last < 0.85 * first  # measured 0.74x at 100 steps on 3 episodes (fresh noise each step)
+
+
 # ---- clear errors, before any work ----------------------------------------------------------
 
 
-def test_aux_method_with_encoder_the_cache_lacks(demo_cache, tmp_path):
-    base = tmp_path / "base"
-    train(_cfg(demo_cache, base, steps=2, checkpoint_every=2), progress=False)
+def test_aux_method_with_encoder_the_cache_lacks(demo_cache, tmp_path_factory, tmp_path):
+    base = shared_base_run(tmp_path_factory)
     out = tmp_path / "pvi"
     with pytest.raises(UserError, match=r"dinov2.*vjepa2"):
         train(_cfg(demo_cache, out, method="pvi", init=str(base), aux=["dinov2"]), progress=False)
@@ -219,7 +235,7 @@ def test_init_base_trained_on_another_vlm_is_refused(demo_cache, tmp_path):
     other = tmp_path / "other.zarr"
     make_synthetic_store(other, vlm=((8, 64), "float32"), aux={"vjepa2": ((12, 64), "float32")})
     base = tmp_path / "base_other"
-    train(_cfg(other, base, steps=2, checkpoint_every=2), progress=False)
+    train(_cfg(other, base, steps=1, checkpoint_every=1), progress=False)
     with pytest.raises(UserError, match="VLM"):
         train(_cfg(demo_cache, tmp_path / "ft", method="none", init=str(base)), progress=False)
 
@@ -242,5 +258,14 @@ def test_run_dir_flags(demo_cache, tmp_path):
         train(_cfg(demo_cache, out), progress=False)
     with pytest.raises(UserError, match="exclusive"):
         train(_cfg(demo_cache, out), resume=True, overwrite=True, progress=False)
+    with pytest.raises(UserError, match="nothing to resume"):
+        train(_cfg(demo_cache, tmp_path / "new"), resume=True, progress=False)
     with pytest.raises(ValueError, match="--init"):
         _cfg(demo_cache, out, method="pvi")
+
+
+def test_resume_with_another_thread_count_is_refused(demo_cache, tmp_path):
+    out = tmp_path / "thr"
+    train(_cfg(demo_cache, out, steps=3, checkpoint_every=1), stop_after=1, progress=False)
+    with pytest.raises(UserError, match="--threads 2.*trained with 1"):
+        train(_cfg(demo_cache, out, steps=3, checkpoint_every=1, torch_threads=2), resume=True, progress=False)

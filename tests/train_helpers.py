@@ -1,4 +1,6 @@
-"""Shared fixtures for the train tests: a small learnable LeRobot dataset extracted into a real cache."""
+"""Shared pieces of the train tests: one small learnable LeRobot dataset extracted into a real cache
+(built once per pytest session, whichever train test module asks first), a base run on it, and the
+subprocess entry point."""
 
 from __future__ import annotations
 
@@ -11,8 +13,16 @@ from pvi_pipeline.schemas.keys import ACTION_DIM, STATE_DIM, VIEWS
 
 ENTRY = Path(__file__).with_name("train_entry.py")
 
+# Smallest sizes that still exercise the real path: 2 episodes (two units in the ledger, episode
+# ends inside the action chunks), 24x32 images (the tiny encoders resize/crop them), 2-frame windows.
+EPISODES, LENGTH, IMAGE_SIZE = 2, 20, (24, 32)
 
-def write_learnable_dataset(root: Path, episodes: int = 3, length: int = 24, image_size=(32, 48)) -> Path:
+_shared: dict[str, Path] = {}  # one cache / base run per session, shared by every train test module
+
+
+def write_learnable_dataset(
+    root: Path, episodes: int = EPISODES, length: int = LENGTH, image_size=IMAGE_SIZE
+) -> Path:
     """Smooth joint trajectories: the action is the next state, so the head can learn it."""
     from pvi_pipeline.data.lerobot_writer import LeRobotWriter
     from pvi_pipeline.data.synthetic import smooth_frames
@@ -30,13 +40,46 @@ def write_learnable_dataset(root: Path, episodes: int = 3, length: int = 24, ima
 
 
 def extract_cache(dataset: Path, out: Path, encoders=("vjepa2-tiny",)) -> Path:
+    import torch
+
     from pvi_pipeline.cache.extraction import ExtractJob
     from pvi_pipeline.stages.extract import run
 
+    threads = torch.get_num_threads()
     job = ExtractJob(datasets=[str(dataset)], out=str(out), encoders=list(encoders), vlm="vlm-tiny", frames=2)
     _, failed = run(job, progress=False)
+    torch.set_num_threads(threads)  # extract sets its own count process-wide
     assert failed == 0
     return out
+
+
+def shared_cache(tmp_path_factory) -> Path:
+    """The session's train cache (vjepa2-tiny aux features, vlm-tiny embeddings)."""
+    if "cache" not in _shared:
+        root = tmp_path_factory.mktemp("train_cache")
+        _shared["cache"] = extract_cache(write_learnable_dataset(root / "ds"), root / "cache.zarr")
+    return _shared["cache"]
+
+
+def shared_base_run(tmp_path_factory) -> Path:
+    """A 2-step `base` run on the shared cache: the base every fine-tune test starts from."""
+    if "base" not in _shared:
+        from pvi_pipeline.schemas.run import TrainConfig
+        from pvi_pipeline.training.session import train
+
+        out = tmp_path_factory.mktemp("train_base") / "base"
+        cfg = TrainConfig(
+            caches=[str(shared_cache(tmp_path_factory))],
+            method="base",
+            out=str(out),
+            steps=2,
+            batch_size=4,
+            checkpoint_every=2,
+            torch_threads=1,
+        )
+        train(cfg, progress=False)
+        _shared["base"] = out
+    return _shared["base"]
 
 
 def entry_cmd(*args: str) -> list[str]:

@@ -69,6 +69,13 @@ class TrainConfig(_Strict):
     mixed_precision: Literal["auto", "bf16", "no"] = Field(
         "auto", description="auto: bf16 autocast on CUDA, full fp32 on CPU."
     )
+    torch_threads: int | None = Field(
+        None,
+        ge=1,
+        description="CPU threads for torch ops; default $OMP_NUM_THREADS, else cores // local ranks. "
+        "Recorded in the run: a resume applies the same count (CPU kernels sum in an order that "
+        "depends on it, so another count changes the low bits).",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> TrainConfig:
@@ -118,3 +125,4 @@ class RunRecord(_Strict):
     window: dict  # window spec of the cache
     stats: dict  # {"state": {...}, "action": {...}} normalization stats of the (first) cache
     world_size: int = 1
+    torch_threads: int | None = None  # resolved CPU thread count (None: a record from before it was kept)

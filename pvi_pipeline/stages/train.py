@@ -6,8 +6,8 @@
     torchrun --nproc-per-node 2 -m pvi_pipeline train ...      # data parallel (gloo CPU / NCCL GPU)
 
 Writes `runs/NAME/` (config.json, checkpoints/<step>/, metrics.jsonl, loss.png). Re-running with
-`--resume` continues exactly where the last complete checkpoint left off; SIGTERM / SIGUSR1 save
-a checkpoint and exit cleanly.
+`--resume` continues exactly where the last complete checkpoint left off (on a finished run it
+says so and exits 0); SIGTERM / SIGUSR1 save a checkpoint and exit cleanly.
 """
 
 from __future__ import annotations
@@ -25,10 +25,18 @@ def command(
         ..., help="base | none | pvi | concat | controlnet | referencenet | controlvla."
     ),
     out: Path = typer.Option(..., help="Run directory to write (runs/NAME)."),
-    preset: str = typer.Option("tiny", help="Action-head size: tiny (CPU) or groot-n1.5 (paper)."),
+    preset: str = typer.Option(
+        "tiny",
+        help="Action-head size of a base run: tiny (CPU) or groot-n1.5 (paper). Fine-tunes take the "
+        "architecture from --init.",
+    ),
     init: str = typer.Option(
         None,
-        help="Base to fine-tune: a base run dir, one of its checkpoints, or an N1.5 action-head .safetensors.",
+        help="Base to fine-tune: a base run dir, one of its checkpoints, or N1.5 action-head weights: "
+        "a GR00T checkpoint folder (config.json + *.safetensors, sharded ok) or a .safetensors file "
+        "with keys action_head.* (backbone.* ignored). The head's dimensions come from the "
+        "action_head_cfg of the config.json in that folder / beside that file (so reduced-size heads "
+        "work); a lone .safetensors is read as the full-size groot-n1.5 head.",
     ),
     aux: list[str] = typer.Option(
         None, "--aux", help="Cached encoder feature for the injection method (repeatable; default all)."
@@ -50,6 +58,12 @@ def command(
     ),
     dropout: float = typer.Option(None, help="Override the preset's dropout (N1.5: 0.2)."),
     device: str = typer.Option(None, help="cpu | cuda (default: cuda if available)."),
+    threads: int = typer.Option(
+        None,
+        "--threads",
+        help="Torch CPU threads (default $OMP_NUM_THREADS, else cores // local ranks). Recorded in the "
+        "run; --resume reuses it, since another count changes the low bits of CPU results.",
+    ),
     resume: bool = typer.Option(
         False, "--resume", help="Continue the run in --out from its last checkpoint."
     ),
@@ -80,6 +94,7 @@ def command(
             zero_init=not no_zero_init,
             freeze_projector=freeze_projector,
             dropout=dropout,
+            torch_threads=threads,
         )
     except ValidationError as err:
         first = err.errors()[0]
@@ -89,6 +104,12 @@ def command(
     import os
 
     if int(os.environ.get("RANK", "0")) == 0:
+        if result.already_complete:
+            typer.echo(
+                f"{out}: already complete at step {result.step}/{cfg.steps} "
+                f"(checkpoint {result.checkpoint.path.name}); nothing to do"
+            )
+            return
         state = "pre-empted, checkpoint saved" if result.preempted else "done"
         loss = f"{result.last_loss:.4f}" if result.last_loss is not None else "-"
         typer.echo(

@@ -38,6 +38,7 @@ class LoopResult:
     data_wait_share: float  # share of wall time spent waiting for batches (this process)
     steps_per_s: float
     losses: list[float] = field(default_factory=list)  # per-step global loss, this session
+    already_complete: bool = False  # --resume found the run finished: nothing was trained
 
 
 def to_device(batch: dict, device: torch.device) -> dict:

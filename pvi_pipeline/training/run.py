@@ -115,6 +115,27 @@ def _checkpoint_at(run_dir: Path, step: int | None) -> Checkpoint:
     return ckpt
 
 
+def _load_method_weights(policy, trainable, tensors: dict, source: Path, method: str) -> None:
+    """Put a fine-tune checkpoint's tensors into `policy`; the key set must be exactly the saved one."""
+    if hasattr(policy, "checkpoint_names"):  # trainable set plus new frozen parts (frozen projector)
+        names = set(policy.checkpoint_names())
+    else:
+        names = {n for n, _ in trainable}
+    if names != set(tensors):
+        raise UserError(
+            f"{source}: holds {len(tensors)} tensors, method {method} stores {len(names)}; "
+            f"missing {sorted(names - set(tensors))[:3]}, unexpected {sorted(set(tensors) - names)[:3]}"
+        )
+    params = dict(policy.named_parameters())
+    with torch.no_grad():
+        for n in names:
+            if tuple(tensors[n].shape) != tuple(params[n].shape):
+                raise UserError(
+                    f"{source}: tensor {n} has shape {tuple(tensors[n].shape)}, the policy expects {tuple(params[n].shape)}"
+                )
+            params[n].copy_(tensors[n])
+
+
 def load_run(run_dir: str | Path, device: str | torch.device = "cpu", step: int | None = None) -> LoadedRun:
     """Rebuild the policy of `run_dir` at its last complete checkpoint (or `step`), in eval mode.
 
@@ -143,15 +164,7 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu", step: int 
         policy, trainable = make_policy(
             train.method, head, record.aux_dims, train.zero_init, train.freeze_projector
         )
-        names = {n for n, _ in trainable}
-        if names != set(tensors):
-            raise UserError(
-                f"{ckpt.model_file}: holds {len(tensors)} tensors, method {train.method} trains {len(names)}; "
-                f"missing {sorted(names - set(tensors))[:3]}, unexpected {sorted(set(tensors) - names)[:3]}"
-            )
-        with torch.no_grad():
-            for n, p in trainable:
-                p.copy_(tensors[n])
+        _load_method_weights(policy, trainable, tensors, ckpt.model_file, train.method)
     policy.to(device).eval()
     policy.requires_grad_(False)
     return LoadedRun(

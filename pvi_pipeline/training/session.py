@@ -6,8 +6,10 @@ fingerprint) runs before the process group, the model or the loader threads are 
 
 from __future__ import annotations
 
+import os
 import random
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +21,7 @@ from pvi_pipeline.schemas.run import AUX_METHODS, BaseRef, CacheRef, RunRecord, 
 from pvi_pipeline.training import distributed
 from pvi_pipeline.training.checkpoint import last_checkpoint, require_checkpoint
 from pvi_pipeline.training.factory import (
+    head_config_to_dict,
     load_groot_head,
     load_state_strict,
     make_head,
@@ -29,8 +32,9 @@ from pvi_pipeline.training.factory import (
 from pvi_pipeline.training.loop import LoopResult, train_loop
 from pvi_pipeline.training.run import CONFIG_FILE, read_record, write_record
 
-# Fields a resumed run must share with the stored config (the rest cannot change the result).
-_RESUME_FREE = {"out"}
+# Fields a resumed run need not repeat: `out` names the run; `torch_threads` is taken from the
+# record (and checked apart) so that a resume without --threads still uses the run's count.
+_RESUME_FREE = {"out", "torch_threads"}
 
 
 @dataclass
@@ -102,20 +106,8 @@ def _resolve_base(cfg: TrainConfig, vlm: dict, vlm_width: int, window: dict, hea
     if cfg.method == "base":
         return BaseRef(kind="scratch"), head_cfg, None
     init = Path(cfg.init)
-    if init.suffix == ".safetensors":
-        if not init.is_file():
-            raise UserError(f"--init {init}: file not found")
-        # An N1.5 action head reads 2048-d Eagle 2.5 embeddings (reference §2.3).
-        if vlm_width != 2048:
-            raise UserError(
-                f"--init {init}: an N1.5 action head reads 2048-d Eagle 2.5 VLM embeddings, but the cache's "
-                f"VLM embeddings are {vlm_width}-d; extract with the N1.5 backbone"
-            )
-        head_cfg = make_head_config("groot-n1.5", vlm_width, cfg.dropout)
-        head = make_head(head_cfg)
-        tensors = load_groot_head(init, head)
-        ref = BaseRef(kind="groot", path=str(init.resolve()), identity=weights_identity(tensors))
-        return ref, head_cfg, tensors
+    if init.suffix == ".safetensors" or is_groot_folder(init):
+        return _resolve_groot_base(init, cfg, vlm_width, window)
     ckpt = require_checkpoint(init)
     base_dir = ckpt.path.parent.parent
     base = read_record(base_dir)
@@ -146,6 +138,76 @@ def _resolve_base(cfg: TrainConfig, vlm: dict, vlm_width: int, window: dict, hea
         vlm_identity=vlm_key(base.vlm),
     )
     return ref, base.head, tensors  # architecture comes from the base (nanoGPT's model_args)
+
+
+def is_groot_folder(path: Path) -> bool:
+    """An HF GR00T checkpoint folder (config.json + *.safetensors), not one of our runs/checkpoints."""
+    return (
+        path.is_dir()
+        and not (path / "checkpoints").is_dir()
+        and (path / "config.json").is_file()
+        and any(path.glob("*.safetensors"))
+        and not (path / "training_state.pt").is_file()
+    )
+
+
+def groot_head_config(init: Path, dropout: float | None) -> tuple[dict, Path | None]:
+    """The head config of N1.5 action-head weights at `init`, and the config.json it came from.
+
+    A GR00T folder, or a .safetensors file with a GR00T `config.json` beside it, gives the
+    dimensions in its `action_head_cfg` (this is how reduced-size heads are described). A lone
+    .safetensors is the real N1.5 head: the `groot-n1.5` preset.
+    """
+    import json
+
+    from pvi_pipeline.models.config import ActionHeadConfig
+
+    overrides = {} if dropout is None else {"dropout": dropout, "vl_dropout": dropout}
+    config_file = init / "config.json" if init.is_dir() else init.with_name("config.json")
+    if not config_file.is_file():
+        return make_head_config("groot-n1.5", 2048, dropout), None
+    try:
+        config = json.loads(config_file.read_text())
+    except json.JSONDecodeError as err:
+        raise UserError(f"{config_file}: not valid JSON ({err})") from err
+    if not isinstance(config, dict) or not isinstance(config.get("action_head_cfg"), dict):
+        raise UserError(
+            f"{config_file}: beside --init {init} but has no `action_head_cfg` (a GR00T N1.5 config.json has "
+            "one); move the .safetensors away from it to load the full-size N1.5 head"
+        )
+    try:
+        head = ActionHeadConfig.from_groot_config(config, **overrides)
+    except (TypeError, ValueError) as err:
+        raise UserError(f"{config_file}: action_head_cfg does not describe an action head: {err}") from err
+    return head_config_to_dict(head), config_file
+
+
+def _resolve_groot_base(init: Path, cfg: TrainConfig, vlm_width: int, window: dict):
+    if not init.exists():
+        raise UserError(f"--init {init}: file not found")
+    head_cfg, config_file = groot_head_config(init, cfg.dropout)
+    source = f"{config_file}" if config_file else "the groot-n1.5 preset (no config.json beside it)"
+    if head_cfg["backbone_embedding_dim"] != vlm_width:
+        raise UserError(
+            f"--init {init}: the action head reads {head_cfg['backbone_embedding_dim']}-d VLM embeddings "
+            f"(from {source}), but the cache's VLM embeddings are {vlm_width}-d; an N1.5 head needs the "
+            "Eagle 2.5 backbone's 2048-d embeddings (extract with the N1.5 VLM)"
+        )
+    if head_cfg["action_horizon"] != window.get("action_horizon"):
+        raise UserError(
+            f"--init {init}: the head predicts {head_cfg['action_horizon']}-step chunks (from {source}), "
+            f"the cache has {window.get('action_horizon')}"
+        )
+    head = make_head(head_cfg)
+    try:
+        tensors = load_groot_head(init, head)
+    except UserError as err:
+        hint = "" if config_file else (
+            "; a reduced-size head needs a GR00T config.json (with action_head_cfg) beside the file"
+        )
+        raise UserError(f"{err}{hint}") from err
+    ref = BaseRef(kind="groot", path=str(init.resolve()), identity=weights_identity(tensors))
+    return ref, head_cfg, tensors
 
 
 def prepare(cfg: TrainConfig, world_size: int = 1) -> Prepared:
@@ -188,16 +250,18 @@ def check_run_dir(out: Path, resume: bool, overwrite: bool) -> None:
         )
 
 
-def _check_resume_config(out: Path, cfg: TrainConfig, record: RunRecord) -> None:
-    stored = read_record(out)
+def _check_train_config(out: Path, cfg: TrainConfig, stored: RunRecord) -> None:
     a = stored.train.model_dump(mode="json")
     b = cfg.model_dump(mode="json")
-    diff = [k for k in a if k not in _RESUME_FREE and a[k] != b[k]]
+    diff = [k for k in a if k not in _RESUME_FREE and a[k] != b.get(k)]
     if diff:
-        details = ", ".join(f"{k}: run {a[k]!r} vs now {b[k]!r}" for k in diff)
+        details = ", ".join(f"{k}: run {a[k]!r} vs now {b.get(k)!r}" for k in diff)
         raise UserError(
             f"{out}/{CONFIG_FILE}: --resume with other settings ({details}); use the run's settings"
         )
+
+
+def _check_resume_record(out: Path, stored: RunRecord, record: RunRecord) -> None:
     if [c.fingerprint for c in stored.caches] != [c.fingerprint for c in record.caches]:
         raise UserError(f"{out}: the caches changed since the run started (fingerprints differ)")
     if stored.world_size != record.world_size:
@@ -205,6 +269,98 @@ def _check_resume_config(out: Path, cfg: TrainConfig, record: RunRecord) -> None
             f"{out}: the run used {stored.world_size} data-parallel ranks, this resume has {record.world_size}; "
             "an exact resume needs the same --nproc-per-node"
         )
+
+
+def default_threads() -> int:
+    """$OMP_NUM_THREADS if set, else the usable cores split over this node's ranks."""
+    env = os.environ.get("OMP_NUM_THREADS", "")
+    if env.isdigit() and int(env) > 0:
+        return int(env)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1"))))
+
+
+def resolve_threads(cfg: TrainConfig, stored: RunRecord | None) -> int:
+    """The torch CPU thread count of this run.
+
+    Fixed per run and applied by the trainer itself rather than inherited from the process: CPU
+    matmul kernels split their sums by thread, so the same step with 1 and with 2 threads can differ
+    in the last bit (measured: about 1e-7 in the loss after ~14 steps). A caller that changed the
+    process-wide count (`extract` sets cores // workers) or a shell with another $OMP_NUM_THREADS
+    must not turn an exact resume into an approximate one, so a resume reuses the recorded count.
+    """
+    if stored is not None and stored.torch_threads is not None:
+        if cfg.torch_threads is not None and cfg.torch_threads != stored.torch_threads:
+            raise UserError(
+                f"{cfg.out}: --threads {cfg.torch_threads}, but the run trained with {stored.torch_threads} "
+                "torch threads; an exact resume needs the same count (drop --threads to use it)"
+            )
+        return stored.torch_threads
+    return cfg.torch_threads or default_threads()
+
+
+@dataclass
+class Built:
+    policy: torch.nn.Module
+    head: torch.nn.Module
+    trainable: list[tuple[str, torch.nn.Parameter]]
+    save_weights: Callable[[], dict[str, torch.Tensor]]  # what model.safetensors holds
+
+
+def build_policy(cfg: TrainConfig, prepared: Prepared, rank: int, device: torch.device) -> Built:
+    """The policy to train: head (with the base weights), method, trainable set; seeded.
+
+    Same seed on every rank for the weights; per-rank streams for dropout and noise after.
+    """
+    record = prepared.record
+    seed_everything(cfg.seed)
+    head = make_head(record.head)
+    if prepared.base_tensors is not None:
+        load_state_strict(head, prepared.base_tensors, cfg.init)
+    policy, trainable = make_policy(cfg.method, head, record.aux_dims, cfg.zero_init, cfg.freeze_projector)
+    policy.to(device)
+    seed_everything(cfg.seed + 1_000_003 * rank)
+    if cfg.method == "base":
+        save = head.state_dict  # a base checkpoint is a whole head
+    elif hasattr(policy, "trainable_state_dict"):
+        save = policy.trainable_state_dict  # trainable set plus new frozen parts (frozen projector)
+    else:
+        save = lambda: {n: p.detach() for n, p in trainable}  # noqa: E731
+    return Built(policy, head, trainable, save)
+
+
+def make_loader(cfg: TrainConfig, record: RunRecord, info: distributed.DistInfo):
+    from pvi_pipeline.cache import CacheLoader
+
+    return CacheLoader(
+        cfg.caches,
+        aux=record.aux,
+        batch_size=cfg.batch_size // info.world_size,
+        seed=cfg.seed,
+        rank=info.rank,
+        world_size=info.world_size,
+        weights=cfg.task_weights,
+    )
+
+
+def _finished(out: Path, cfg: TrainConfig) -> LoopResult | None:
+    """The result of a run whose last checkpoint already reached cfg.steps, else None."""
+    ckpt = last_checkpoint(out / "checkpoints")
+    if ckpt is None or ckpt.step < cfg.steps:
+        return None
+    from pvi_pipeline.training.metrics import read_metrics
+
+    rows = [r for r in read_metrics(out) if "loss" in r]
+    last_row = rows[-1] if rows else {}
+    return LoopResult(
+        step=ckpt.step,
+        preempted=False,
+        last_loss=last_row.get("loss"),
+        checkpoint=ckpt,
+        data_wait_share=float(last_row.get("data_wait", 0.0)),
+        steps_per_s=float(last_row.get("steps_per_s", 0.0)),
+        already_complete=True,
+    )
 
 
 def train(
@@ -216,16 +372,29 @@ def train(
     stop_after: int | None = None,
     progress: bool = True,
 ) -> LoopResult:
-    """Train (or resume) the run `cfg.out`. Rank, world size and device are read here, once."""
+    """Train (or resume) the run `cfg.out`. Rank, world size and device are read here, once.
+
+    `--resume` on a run that already reached `cfg.steps` checks the settings and returns at
+    once (`already_complete`): re-invoking a finished run is a no-op, not an error.
+    """
     out = Path(cfg.out)
     check_run_dir(out, resume, overwrite)
+    stored = read_record(out) if resume else None
+    if resume:
+        _check_train_config(out, cfg, stored)
+        done = _finished(out, cfg)
+        if done is not None:
+            return done
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    world = int(__import__("os").environ.get("WORLD_SIZE", "1"))
+    world = int(os.environ.get("WORLD_SIZE", "1"))
     prepared = prepare(cfg, world_size=world)
     record = prepared.record
+    record.torch_threads = resolve_threads(cfg, stored)
     if resume:
-        _check_resume_config(out, cfg, record)
+        _check_resume_record(out, stored, record)
 
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(record.torch_threads)
     info = distributed.init_distributed(dev)
     if dev.type == "cuda":
         dev = torch.device("cuda", info.local_rank)
@@ -242,32 +411,8 @@ def train(
         if resume:
             resume_from = last_checkpoint(out / "checkpoints")  # None: killed before the first one
 
-        # Same seed on every rank for the weights; per-rank streams for dropout and noise after.
-        seed_everything(cfg.seed)
-        head = make_head(record.head)
-        if prepared.base_tensors is not None:
-            load_state_strict(head, prepared.base_tensors, cfg.init)
-        policy, trainable = make_policy(
-            cfg.method, head, record.aux_dims, cfg.zero_init, cfg.freeze_projector
-        )
-        policy.to(dev)
-        seed_everything(cfg.seed + 1_000_003 * info.rank)
-
-        from pvi_pipeline.cache import CacheLoader
-
-        loader = CacheLoader(
-            cfg.caches,
-            aux=record.aux,
-            batch_size=cfg.batch_size // info.world_size,
-            seed=cfg.seed,
-            rank=info.rank,
-            world_size=info.world_size,
-            weights=cfg.task_weights,
-        )
-        if cfg.method == "base":
-            save = lambda: head.state_dict()  # noqa: E731  (a base checkpoint is a whole head)
-        else:
-            save = lambda: {n: p.detach() for n, p in trainable}  # noqa: E731
+        built = build_policy(cfg, prepared, info.rank, dev)
+        loader = make_loader(cfg, record, info)
         metadata = {
             "format": "pvi-pipeline-run",
             "method": cfg.method,
@@ -278,14 +423,14 @@ def train(
         }
         try:
             result = train_loop(
-                policy,
-                trainable,
+                built.policy,
+                built.trainable,
                 loader,
                 cfg,
                 out,
                 dist_info=info,
                 device=dev,
-                save_weights=save,
+                save_weights=built.save_weights,
                 checkpoint_metadata=metadata,
                 resume_from=resume_from,
                 stop_after=stop_after,
@@ -296,3 +441,4 @@ def train(
         return result
     finally:
         distributed.shutdown_distributed(info)
+        torch.set_num_threads(previous_threads)  # the count is this run's, not the caller's
