@@ -124,6 +124,12 @@ class InjectionMethod(nn.Module):
     def make_branch(self) -> DiT:
         return DiT(self.cfg)
 
+    def make_injectors(self) -> nn.ModuleList:
+        """One Linear(D -> D) per DiT block, zero-init unless the ablation asks otherwise."""
+        D = self.cfg.inner_dim
+        make = (lambda: zero_module(nn.Linear(D, D))) if self.zero_init else (lambda: nn.Linear(D, D))
+        return nn.ModuleList([make() for _ in range(self.cfg.num_layers)])
+
     def copy_dit(self, branch: DiT) -> None:
         """diffusers from_unet style: copy the base DiT into `branch`, submodule by submodule."""
         for name in ("timestep_encoder", "transformer_blocks", "norm_out", "proj_out_1", "proj_out_2"):
@@ -131,6 +137,10 @@ class InjectionMethod(nn.Module):
             dst.load_state_dict(src.state_dict(), assign=any(p.is_meta for p in dst.parameters()))
 
     # ---- trainable set ----------------------------------------------------------------------------
+    # The frozen VL stack, and a branch copy's output head, which per-block injection never uses.
+    FROZEN_VL_STACK = ("head.vlln", "head.vl_self_attention")
+    UNUSED_BRANCH_HEAD = ("branch.proj_out_1", "branch.proj_out_2")
+
     def frozen_modules(self) -> list[str]:
         """Module paths whose parameters are frozen (and kept in eval mode); everything else trains."""
         return ["aux_projector"] if self.freeze_projector and hasattr(self, "aux_projector") else []

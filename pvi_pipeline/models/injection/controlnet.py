@@ -33,25 +33,13 @@ class ControlNetInjection(InjectionMethod):
         self.aux_projector = self.make_aux_projector(D, zero_when_zero_init=False)
         self.aux_condition = zero_module(nn.Linear(D, D)) if self.zero_init else nn.Linear(D, D)
         self.branch = self.make_branch()
-        self.injectors = nn.ModuleList(
-            [
-                zero_module(nn.Linear(D, D)) if self.zero_init else nn.Linear(D, D)
-                for _ in range(self.cfg.num_layers)
-            ]
-        )
+        self.injectors = self.make_injectors()
 
     def copy_from_base(self) -> None:
         self.copy_dit(self.branch)
 
     def frozen_modules(self) -> list[str]:
-        return [
-            "head.model",
-            "head.vlln",
-            "head.vl_self_attention",
-            "branch.proj_out_1",
-            "branch.proj_out_2",
-            *super().frozen_modules(),
-        ]
+        return ["head.model", *self.FROZEN_VL_STACK, *self.UNUSED_BRANCH_HEAD, *super().frozen_modules()]
 
     def encode_aux(self, batch: Mapping[str, Any]) -> Tensor:
         tokens = self.aux_projector(self.batch_aux(batch))  # (B, L, D)

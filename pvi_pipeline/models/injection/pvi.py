@@ -25,40 +25,27 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from torch import Tensor, nn
+from torch import Tensor
 
 from pvi_pipeline.models.action_head import HeadContext
-from pvi_pipeline.models.injection.base import InjectionMethod, zero_module
+from pvi_pipeline.models.injection.base import InjectionMethod
 
 
 class PVIInjection(InjectionMethod):
     name = "pvi"
 
     def build(self) -> None:
-        D = self.cfg.inner_dim
         self.aux_projector = self.make_aux_projector(
             self.cfg.backbone_embedding_dim, zero_when_zero_init=True
         )
         self.branch = self.make_branch()
-        self.injectors = nn.ModuleList(
-            [
-                zero_module(nn.Linear(D, D)) if self.zero_init else nn.Linear(D, D)
-                for _ in range(self.cfg.num_layers)
-            ]
-        )
+        self.injectors = self.make_injectors()
 
     def copy_from_base(self) -> None:
         self.copy_dit(self.branch)
 
     def frozen_modules(self) -> list[str]:
-        return [
-            "head.model",
-            "head.vlln",
-            "head.vl_self_attention",
-            "branch.proj_out_1",
-            "branch.proj_out_2",
-            *super().frozen_modules(),
-        ]
+        return ["head.model", *self.FROZEN_VL_STACK, *self.UNUSED_BRANCH_HEAD, *super().frozen_modules()]
 
     def encode_aux(self, batch: Mapping[str, Any]) -> Tensor:
         return self.aux_projector(self.batch_aux(batch))  # (B, L, 2048)

@@ -38,13 +38,7 @@ class ReferenceNetInjection(InjectionMethod):
         self.copy_dit(self.branch)
 
     def frozen_modules(self) -> list[str]:
-        return [
-            "head.vlln",
-            "head.vl_self_attention",
-            "branch.proj_out_1",
-            "branch.proj_out_2",
-            *super().frozen_modules(),
-        ]
+        return [*self.FROZEN_VL_STACK, *self.UNUSED_BRANCH_HEAD, *super().frozen_modules()]
 
     def source_block(self, i: int) -> int:
         """Branch block whose output feeds main cross block i: the end of the pair (i, i + 1)."""
