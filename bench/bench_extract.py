@@ -1,10 +1,22 @@
-"""Extraction throughput: windows/s, the share of wall time outside the encoders' forwards
-(decode, preprocess, write; goal <= 20 %), and bytes on disk per sample vs the raw frames.
+"""Extraction throughput: windows/s, where the wall time outside the encoders goes (goal: <= 20 %),
+and bytes on disk per sample vs the raw frames.
 
-    python bench/bench_extract.py --episodes 3 --length 40 --frames 8 --threads 2
+    python bench/bench_extract.py --episodes 3 --length 40 --frames 8 --threads 1
+    python bench/bench_extract.py --episodes 6 --workers 2 --threads 1     # local processes
+    python bench/bench_extract.py --profile 40                            # + cProfile top 40
 
 Writes a synthetic LeRobot dataset (data layer's writer) and extracts it with the tiny presets
-(or --encoder/--vlm of your choice) into a fresh store, one process.
+(or --encoder/--vlm of your choice) into a fresh store. Models are loaded before the clock starts.
+
+What is counted as what (one worker):
+  encode()          wall time inside `encoder.encode` / `vlm.encode` calls, as `extract` records it
+  model forward     encode() minus the time inside `encoders.preprocessing.preprocess` (resize,
+                    crop, normalize; timed here by wrapping that function, in this process only)
+  outside forward   1 - model forward / wall (the strict metric: preprocessing counts as overhead)
+  outside encode()  1 - encode() / wall (preprocessing counts as encoder work)
+Decode, chunk writes, os.sync and commits run on the I/O thread, overlapped with encoding; they
+show in the wall time only where the main thread waits for them ("waiting for decode", "waiting
+for the last commit").
 """
 
 from __future__ import annotations
@@ -17,6 +29,25 @@ import time
 from pathlib import Path
 
 
+def _time_preprocess() -> dict[str, float]:
+    """Wrap `preprocess` where the encoder modules imported it; returns the running total."""
+    from pvi_pipeline.encoders import dinov2, vjepa2, vlm
+
+    spent = {"preprocess_s": 0.0}
+    original = vjepa2.preprocess
+
+    def timed(*args, **kwargs):
+        t0 = time.perf_counter()
+        try:
+            return original(*args, **kwargs)
+        finally:
+            spent["preprocess_s"] += time.perf_counter() - t0
+
+    for module in (vjepa2, dinov2, vlm):
+        module.preprocess = timed
+    return spent
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=3)
@@ -26,12 +57,21 @@ def main() -> None:
     p.add_argument("--encoder", action="append", default=None)
     p.add_argument("--vlm", default="vlm-tiny")
     p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    p.add_argument("--workers", type=int, default=1, help="local worker processes (run_workers)")
+    p.add_argument("--profile", type=int, default=0, help="print the cProfile top N (one worker)")
     args = p.parse_args()
 
     import torch
 
-    from pvi_pipeline.cache.extraction import ExtractJob, Extractor, make_plan, prepare_store, run_local
+    from pvi_pipeline.cache.extraction import (
+        ExtractJob,
+        Extractor,
+        make_plan,
+        prepare_store,
+        run_local,
+        run_workers,
+    )
     from pvi_pipeline.data.lerobot import DatasetSchema, LeRobotWriter
     from pvi_pipeline.data.synthetic import random_episode
     from pvi_pipeline.schemas.keys import VIEWS
@@ -55,12 +95,31 @@ def main() -> None:
             torch_threads=args.threads,
         )
         store = prepare_store(job, make_plan(job))
-        extractor = Extractor(job, store)  # model load is not part of the per-window cost
-        t0 = time.perf_counter()
-        results = run_local(job, store, progress=False, extractor=extractor)
-        wall = time.perf_counter() - t0
+        pre = None
+        if args.workers == 1:
+            pre = _time_preprocess()
+            extractor = Extractor(job, store)  # model load is not part of the per-window cost
+            profiler = None
+            if args.profile:
+                import cProfile
+
+                profiler = cProfile.Profile()
+                profiler.enable()
+            t0 = time.perf_counter()
+            results = run_local(job, store, progress=False, extractor=extractor)
+            wall = time.perf_counter() - t0
+            if profiler is not None:
+                import pstats
+
+                profiler.disable()
+                pstats.Stats(profiler).sort_stats("cumulative").print_stats(args.profile)
+        else:
+            t0 = time.perf_counter()  # includes spawning the workers and loading their models
+            results = run_workers(job, store, args.workers, progress=False)
+            wall = time.perf_counter() - t0
+        markers = store.ledger.done().values()
+        steady = max(m["committed_at"] for m in markers) - min(m["claimed_at"] for m in markers)
         windows = sum(r.samples for r in results)
-        encode = sum(r.encode_s for r in results)
         disk = sum(
             f.stat().st_size
             for n in store.layout.features
@@ -68,14 +127,42 @@ def main() -> None:
             if f.is_file()
         )
         raw = windows * len(VIEWS) * h * w * 3
-        print(f"encoders {job.encoders} vlm {job.vlm} T={args.frames} images {h}x{w} threads {args.threads}")
-        print(f"windows: {windows} in {wall:.2f} s = {windows / wall:.1f} windows/s")
         print(
-            f"encoder forwards: {encode:.2f} s; outside them (decode, preprocess, write): {1 - encode / wall:.0%} of wall time"
+            f"encoders {job.encoders} vlm {job.vlm} T={args.frames} images {h}x{w} "
+            f"workers {args.workers} x torch threads {args.threads}; {len(results)} units"
         )
         print(
-            f"bytes on disk per sample: {disk / windows / 1e3:.1f} KB; raw uint8 frames of the anchor: {raw / windows / 1e3:.1f} KB "
-            f"(ratio {disk / raw:.2f})"
+            f"windows: {windows} in {wall:.2f} s = {windows / wall:.1f} windows/s; first claim -> last commit "
+            f"{steady:.2f} s = {windows / steady:.1f} windows/s"
+        )
+        if pre is not None:
+            total = {}
+            for r in results:
+                for k, v in r.timings.items():
+                    total[k] = total.get(k, 0.0) + v
+            enc, prep = total.get("encode_s", 0.0), pre["preprocess_s"]
+            per_model = ", ".join(
+                f"{k[7:-2]} {v:.2f}" for k, v in total.items() if k.startswith("encode_") and k != "encode_s"
+            )
+            other = wall - enc - total.get("gather_s", 0) - total.get("wait_load_s", 0)
+            print(
+                f"main thread ({wall:.2f} s): encode() {enc:.2f} s ({per_model}) = model forward "
+                f"{enc - prep:.2f} s + preprocess() {prep:.2f} s; window gather {total.get('gather_s', 0):.2f} s; "
+                f"waiting for decode {total.get('wait_load_s', 0):.2f} s; other {other:.2f} s "
+                "(finite checks, copies to numpy, ledger, waiting for the last commit)"
+            )
+            print(
+                f"I/O thread (overlapped): decode {total.get('load_s', 0):.2f} s, zarr writes "
+                f"{total.get('write_s', 0):.2f} s, os.sync {total.get('sync_s', 0):.2f} s, "
+                f"commits {total.get('commit_s', 0):.2f} s"
+            )
+            print(
+                f"outside the model forward: {1 - (enc - prep) / wall:.0%} of wall time; "
+                f"outside encode() (preprocessing counted as encoder): {1 - enc / wall:.0%}"
+            )
+        print(
+            f"bytes on disk per sample: {disk / windows / 1e3:.1f} KB; raw uint8 frames of the anchor: "
+            f"{raw / windows / 1e3:.1f} KB (ratio {disk / raw:.2f})"
         )
     finally:
         shutil.rmtree(work, ignore_errors=True)

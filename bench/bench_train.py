@@ -104,7 +104,9 @@ class OnlineFeatures:
         t0 = time.perf_counter()
         episodes = {int(e): load_episode(self.info, int(e)) for e in batch[keys.B_EPISODE_INDEX].unique()}
         clips, current, texts = [], [], []
-        for e, t in zip(batch[keys.B_EPISODE_INDEX].tolist(), batch[keys.B_FRAME_INDEX].tolist(), strict=True):
+        for e, t in zip(
+            batch[keys.B_EPISODE_INDEX].tolist(), batch[keys.B_FRAME_INDEX].tolist(), strict=True
+        ):
             ep = episodes[e]
             frames = np.stack([ep.frames[v] for v in episode_views(ep)], axis=1)  # [T_ep, V, H, W, 3]
             idx = window_frame_indices(ep.timestamp, t, self.window)  # [T]
@@ -124,7 +126,7 @@ class OnlineFeatures:
 
 
 def run_trainer(policy, trainable, loader, steps: int, batch_size: int, out: Path):
-    """`steps` optimizer steps of the real training loop; (LoopResult, seconds per step)."""
+    """`steps` optimizer steps of the real training loop (its steps/s leaves out the final save)."""
     from pvi_pipeline.schemas.run import TrainConfig
     from pvi_pipeline.training.loop import train_loop
 
@@ -132,9 +134,7 @@ def run_trainer(policy, trainable, loader, steps: int, batch_size: int, out: Pat
         caches=["bench"], method="pvi", init="bench", out=str(out), steps=steps, batch_size=batch_size,
         checkpoint_every=10**9, log_every=10**9, warmup_ratio=0.0,
     )  # fmt: skip
-    t0 = time.perf_counter()
-    res = train_loop(policy, trainable, loader, cfg, out, save_weights=lambda: {}, progress=False)
-    return res, (time.perf_counter() - t0) / steps
+    return train_loop(policy, trainable, loader, cfg, out, save_weights=lambda: {}, progress=False)
 
 
 def measured(args, work: Path) -> dict:
@@ -152,20 +152,30 @@ def measured(args, work: Path) -> dict:
     vlm_width = int(store.features["vl_embs"][0][-1])
     aux_dim = int(store.features["vjepa2"][0][-1])
 
-    def loader(seed=0):
-        return CacheLoader([cache], aux=["vjepa2"], batch_size=args.batch_size, seed=seed)
+    def loader(seed=0, background=True):
+        from pvi_pipeline.training.prefetch import BackgroundBatches
+
+        ld = CacheLoader([cache], aux=["vjepa2"], batch_size=args.batch_size, seed=seed)
+        return BackgroundBatches(ld) if background else ld  # as `train` streams it
 
     results = {}
-    print(f"\n1. data wait of the trainer (PVI, batch {args.batch_size}, {args.steps} steps after {args.warmup} warm-up)")
-    for name, overrides in (("tiny", {}), ("tiny-wide", WIDE)):
+    print(
+        f"\n1. data wait of the trainer (PVI, batch {args.batch_size}, {args.steps} steps after {args.warmup} warm-up)"
+    )
+    for name, overrides, background in (
+        ("tiny", {}, False),
+        ("tiny", {}, True),
+        ("tiny-wide", WIDE, True),
+    ):
         policy, trainable = make_pvi(overrides, vlm_width, aux_dim)
-        ld = loader()
+        ld = loader(background=background)
+        label = f"{name}, {'background batches' if background else 'plain CacheLoader'}"
         run_trainer(policy, trainable, ld, args.warmup, args.batch_size, work / f"warm-{name}")
-        res, per_step = run_trainer(policy, trainable, ld, args.steps, args.batch_size, work / f"run-{name}")
+        res = run_trainer(policy, trainable, ld, args.steps, args.batch_size, work / f"run-{name}")
         ld.close()
         params = sum(p.numel() for _, p in trainable)
-        results[name] = (res, per_step)
-        print(f"   {name:9s}  {params / 1e6:6.2f} M trainable  {res.steps_per_s:6.2f} steps/s  "
+        results[name] = res
+        print(f"   {label:34s} {params / 1e6:6.2f} M trainable  {res.steps_per_s:6.2f} steps/s  "
               f"data wait {100 * res.data_wait_share:5.2f} % of step time  peak RSS {peak_rss_mb():.0f} MB")  # fmt: skip
 
     print("\n2. cache vs online encoding (tiny PVI, same batches, same encoders, same train step)")
@@ -173,13 +183,16 @@ def measured(args, work: Path) -> dict:
     vlm = load_vlm(store.vlm["preset"])
     timings = {"decode_s": 0.0, "encode_s": 0.0, "max_abs_diff": 0.0}
     policy, trainable = make_pvi({}, vlm_width, aux_dim)
-    base = loader()
-    online = OnlineFeatures(iter(base), work / "ds", encoder, vlm, WindowSpec.from_dict(store.window), timings)
+    base = loader(background=False)
+    online = OnlineFeatures(
+        iter(base), work / "ds", encoder, vlm, WindowSpec.from_dict(store.window), timings
+    )
     run_trainer(policy, trainable, online, args.warmup, args.batch_size, work / "warm-online")
     timings.update(decode_s=0.0, encode_s=0.0)
-    res, per_step = run_trainer(policy, trainable, online, args.steps, args.batch_size, work / "online")
+    res = run_trainer(policy, trainable, online, args.steps, args.batch_size, work / "online")
     base.close()
-    cached = results["tiny"][1]
+    cached = 1 / results["tiny"].steps_per_s
+    per_step = 1 / res.steps_per_s
     train_s = per_step * (1 - res.data_wait_share)
     print(f"   from the cache   {1 / cached:6.2f} steps/s")
     print(f"   online encoding  {1 / per_step:6.2f} steps/s  (per step: decode {1e3 * timings['decode_s'] / args.steps:.0f} ms, "
@@ -259,7 +272,14 @@ def pvi_step_flops(head_cfg, vl_tokens: int, aux_tokens: int, aux_dim: int) -> d
     M = head_cfg.sequence_length  # state + future tokens + action tokens
     d = head_cfg.inner_dim
     cross = [i % 2 == 0 if head_cfg.interleave_self_attention else True for i in range(head_cfg.num_layers)]
-    parts = {"vl_stack": 0.0, "main_dit": 0.0, "branch": 0.0, "aux_projector": 0.0, "injectors": 0.0, "head_io": 0.0}
+    parts = {
+        "vl_stack": 0.0,
+        "main_dit": 0.0,
+        "branch": 0.0,
+        "aux_projector": 0.0,
+        "injectors": 0.0,
+        "head_io": 0.0,
+    }
 
     def cross_kv(name: str) -> bool:
         """A cross-attention block's K/V projection (it reads the VL or aux tokens)."""
@@ -289,7 +309,7 @@ def pvi_step_flops(head_cfg, vl_tokens: int, aux_tokens: int, aux_dim: int) -> d
             parts["head_io"] += 3 * 2 * w * M
     vl = head_cfg.vl_num_attention_heads * head_cfg.vl_attention_head_dim
     parts["vl_stack"] += head_cfg.vl_num_layers * 4 * vl_tokens * vl_tokens * vl
-    for i, is_cross in enumerate(cross):
+    for is_cross in cross:
         n_main, n_branch = (vl_tokens, aux_tokens) if is_cross else (M, M)
         parts["main_dit"] += 2 * 4 * M * n_main * d  # forward + grads of the queries' path
         parts["branch"] += 3 * 4 * M * n_branch * d
@@ -339,9 +359,15 @@ def flop_model(cache: Path | None, batch_size: int) -> None:
     step = sum(parts.values())
     T = 1e12
     print("\n3. paper scale, FLOPs per sample, counted from the configs (GPU-bound assumption: time ~ FLOPs)")
-    print(f"   V-JEPA2 ViT-g, {views} views x {frames} frames at {vj['crop_size']} px ({aux_tokens} tokens): {enc / T:6.2f} TFLOP")
-    print(f"   (DINOv2-giant, last frame, {views} views at {dino['preprocessing']['crop']} px:        {dino_f / T:6.2f} TFLOP)")
-    print(f"   VLM (Eagle 2.5: SigLIP x {views} + {vlm['select_layer']} Qwen3 layers over {vlm['max_tokens']} tokens):          {vlm_f / T:6.2f} TFLOP")
+    print(
+        f"   V-JEPA2 ViT-g, {views} views x {frames} frames at {vj['crop_size']} px ({aux_tokens} tokens): {enc / T:6.2f} TFLOP"
+    )
+    print(
+        f"   (DINOv2-giant, last frame, {views} views at {dino['preprocessing']['crop']} px:        {dino_f / T:6.2f} TFLOP)"
+    )
+    print(
+        f"   VLM (Eagle 2.5: SigLIP x {views} + {vlm['select_layer']} Qwen3 layers over {vlm['max_tokens']} tokens):          {vlm_f / T:6.2f} TFLOP"
+    )
     print(f"   PVI training step on groot-n1.5 (fwd + bwd):                        {step / T:6.2f} TFLOP")
     print("      " + ", ".join(f"{k} {v / T:.2f}" for k, v in parts.items()))
     online = enc + vlm_f + step

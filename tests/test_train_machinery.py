@@ -174,3 +174,28 @@ def test_checkpoint_write_is_atomic(tmp_path):
     assert ck.step == 3 and torch.equal(ck.load_weights()["w"], torch.zeros(2))
     assert ck.metadata()["method"] == "x"
     assert not list(root.glob(".tmp-*"))
+
+
+def test_background_batches_report_the_position_of_the_batches_handed_out():
+    import time
+
+    from pvi_pipeline.training.prefetch import BackgroundBatches
+
+    bg = BackgroundBatches(ArrayLoader(), depth=3)
+    got = [next(bg) for _ in range(3)]
+    time.sleep(0.2)  # the thread has run ahead by `depth` batches by now
+    assert bg.loader.state_dict() != bg.state_dict() == {"epoch": 0, "pos": 24}
+    fresh = ArrayLoader()
+    fresh.load_state_dict(bg.state_dict())
+    after = next(iter(fresh))
+    assert all(torch.equal(after[k], v) for k, v in next(bg).items())  # resume continues exactly there
+    plain = _take(ArrayLoader(), 3)  # the same batches, in the same order, as without the thread
+    assert all(torch.equal(a[keys.B_STATE], b[keys.B_STATE]) for a, b in zip(got, plain, strict=True))
+    bg.close()
+    with pytest.raises(RuntimeError, match="before the first batch"):
+        bg.load_state_dict({"epoch": 0, "pos": 0})
+
+
+def _take(loader, n):
+    it = iter(loader)
+    return [next(it) for _ in range(n)]

@@ -180,7 +180,9 @@ def test_n15_init_errors_name_the_file(demo_cache, tmp_path):
     (lone.parent / "config.json").write_text(json.dumps({"model_type": "bert"}))
     with pytest.raises(UserError, match=r"config.json.*action_head_cfg"):
         train(_cfg(demo_cache, tmp_path / "b", init=str(lone)), progress=False)
-    config = _n15_config({"hidden": 64, "inner": 64, "vl_dim": 64, "future": 4, "max_seq": 64, "layers": 6, "vl_layers": 1})
+    config = _n15_config(
+        {"hidden": 64, "inner": 64, "vl_dim": 64, "future": 4, "max_seq": 64, "layers": 6, "vl_layers": 1}
+    )
     (lone.parent / "config.json").write_text(json.dumps(config))  # says 6 layers, the file has 4
     with pytest.raises(UserError, match=r"head.safetensors.*transformer_blocks.4"):
         train(_cfg(demo_cache, tmp_path / "c", init=str(lone)), progress=False)

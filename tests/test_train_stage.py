@@ -268,4 +268,6 @@ def test_resume_with_another_thread_count_is_refused(demo_cache, tmp_path):
     out = tmp_path / "thr"
     train(_cfg(demo_cache, out, steps=3, checkpoint_every=1), stop_after=1, progress=False)
     with pytest.raises(UserError, match="--threads 2.*trained with 1"):
-        train(_cfg(demo_cache, out, steps=3, checkpoint_every=1, torch_threads=2), resume=True, progress=False)
+        train(
+            _cfg(demo_cache, out, steps=3, checkpoint_every=1, torch_threads=2), resume=True, progress=False
+        )

@@ -17,7 +17,8 @@ import hashlib
 import os
 import time
 import traceback
-from dataclasses import dataclass
+from concurrent.futures import Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -72,6 +73,7 @@ class UnitResult:
     seconds: float = 0.0
     reason: str = ""
     encode_s: float = 0.0
+    timings: dict[str, float] = field(default_factory=dict)  # seconds by step (see _extract)
 
 
 def unit_id(dataset_index: int, episode_index: int) -> str:
@@ -278,7 +280,11 @@ class Extractor:
                     f"{[want.shape[-1], want.logical_dtype]}; use the settings the store was made with"
                 )
 
-    def features(self, episode, timings: dict[str, float] | None = None) -> dict[str, np.ndarray]:
+        # One I/O thread per worker: decodes the next episode and writes chunk files while this
+        # thread runs the encoders (zarr waits on I/O and PyAV decodes with the GIL released).
+        self.io = ThreadPoolExecutor(1, thread_name_prefix="extract-io")
+
+    def features(self, episode, timings: dict[str, float] | None = None, sink=None) -> dict[str, np.ndarray]:
         return extract_episode_features(
             episode,
             self.encoders,
@@ -287,47 +293,112 @@ class Extractor:
             self.job.anchor_stride,
             batch_size=self.job.batch_size,
             timings=timings,
+            sink=sink,
         )
+
+
+@dataclass
+class _Claimed:
+    """A unit this worker holds, its episode being decoded on the I/O thread."""
+
+    unit: UnitSpec
+    lease: Any
+    started: float  # perf_counter
+    claimed_at: float  # time.time(), into the done marker
+    episode: Future
+
+
+def _load(job: ExtractJob, unit: UnitSpec) -> tuple[Any, float]:
+    from pvi_pipeline.data.lerobot import load_episode
+
+    t0 = time.perf_counter()
+    episode = load_episode(job.datasets[unit.dataset_index], unit.episode_index)
+    return episode, time.perf_counter() - t0
+
+
+def _claim(job: ExtractJob, store: CacheStore, extractor: Extractor, unit: UnitSpec) -> _Claimed | UnitResult:
+    """Claim the unit and start decoding it, or say why not ("busy" / "skipped")."""
+    started = time.perf_counter()
+    lease = store.ledger.claim(unit.id)
+    if lease is None:
+        return UnitResult(unit.id, "busy")
+    if store.is_committed(unit.id):
+        lease.release()
+        return UnitResult(unit.id, "skipped")
+    lease.keep_alive(max(0.05, job.lease_timeout_s / 3))
+    return _Claimed(unit, lease, started, time.time(), extractor.io.submit(_load, job, unit))
+
+
+def _extract(job: ExtractJob, store: CacheStore, extractor: Extractor, c: _Claimed) -> Future:
+    """Encode a claimed unit on this thread; its chunk writes and its commit queue on the I/O
+    thread. Returns a future of the UnitResult, set once the unit is committed (or has failed);
+    the lease is held until then."""
+    unit, timings = c.unit, {}
+    writer = None
+    writes: list[Future] = []
+
+    def sink(name: str, lo: int, block: np.ndarray) -> None:
+        writes.append(extractor.io.submit(writer.write, name, lo, block))
+        while sum(not f.done() for f in writes) > 8:  # bound the blocks waiting in memory
+            next(f for f in writes if not f.done()).result()
+
+    try:
+        writer = store.unit_writer(unit)  # clears what a killed attempt left
+        t0 = time.perf_counter()
+        episode, timings["load_s"] = c.episode.result()
+        timings["wait_load_s"] = time.perf_counter() - t0
+        arrays = extractor.features(episode, timings, sink)
+        if len(arrays["frame_index"]) != unit.num_samples:
+            raise UserError(
+                f"unit {unit.id}: {len(arrays['frame_index'])} samples, the plan says {unit.num_samples}"
+            )
+    except Exception as err:  # a bad episode (or a bug) fails this unit only
+        wait(writes)
+        return extractor.io.submit(_fail, job, store, writer, c, err)
+    return extractor.io.submit(_commit, job, store, writer, c, arrays, writes, timings)
+
+
+def _commit(job, store, writer, c: _Claimed, arrays, writes: list[Future], timings) -> UnitResult:
+    """I/O thread: the unit's last writes, one sync, rename, done marker; then release."""
+    unit = c.unit
+    try:
+        for f in writes:  # all done (one FIFO thread); re-raises a failed chunk write
+            f.result()
+        t0 = time.perf_counter()
+        marker = writer.commit(arrays, lease=c.lease, extra={"timings": timings, "claimed_at": c.claimed_at})
+        timings |= marker["timings"] | {"commit_s": time.perf_counter() - t0}
+    except LeaseLost as err:
+        c.lease.release()
+        return UnitResult(unit.id, "busy", reason=str(err))
+    except Exception as err:
+        return _fail(job, store, writer, c, err)
+    c.lease.release()
+    return UnitResult(
+        unit.id,
+        "done",
+        unit.num_samples,
+        time.perf_counter() - c.started,
+        encode_s=timings.get("encode_s", 0.0),
+        timings=timings,
+    )
+
+
+def _fail(job, store, writer, c: _Claimed, err: Exception) -> UnitResult:
+    if writer is not None:
+        writer.abort()
+    store.clear_unit(c.unit.id)
+    reason = _reason(job, c.unit, err)
+    store.ledger.mark_failed(c.unit.id, reason)
+    c.lease.release()
+    return UnitResult(c.unit.id, "failed", reason=reason, seconds=time.perf_counter() - c.started)
 
 
 def run_unit(job: ExtractJob, store: CacheStore, extractor: Extractor, unit: UnitSpec) -> UnitResult:
     """Claim, extract, commit one unit. Never raises for a bad episode: it reports "failed"."""
-    from pvi_pipeline.data.lerobot import load_episode
-
-    start = time.perf_counter()
-    lease = store.ledger.claim(unit.id)
-    if lease is None:
-        return UnitResult(unit.id, "busy")
-    try:
-        if store.is_committed(unit.id):
-            return UnitResult(unit.id, "skipped")
-        lease.keep_alive(max(0.05, job.lease_timeout_s / 3))
-        store.clear_unit(unit.id)
-        timings: dict[str, float] = {}
-        try:
-            episode = load_episode(job.datasets[unit.dataset_index], unit.episode_index)
-            arrays = extractor.features(episode, timings)
-            if len(arrays["frame_index"]) != unit.num_samples:
-                raise UserError(
-                    f"unit {unit.id}: {len(arrays['frame_index'])} samples, the plan says {unit.num_samples}"
-                )
-            store.write_unit(unit, arrays, lease=lease, extra={"timings": timings})
-        except LeaseLost as err:
-            return UnitResult(unit.id, "busy", reason=str(err))
-        except Exception as err:  # a bad episode (or a bug) fails this unit only
-            reason = _reason(job, unit, err)
-            store.clear_unit(unit.id)
-            store.ledger.mark_failed(unit.id, reason)
-            return UnitResult(unit.id, "failed", reason=reason, seconds=time.perf_counter() - start)
-        return UnitResult(
-            unit.id,
-            "done",
-            unit.num_samples,
-            time.perf_counter() - start,
-            encode_s=timings.get("encode_s", 0.0),
-        )
-    finally:
-        lease.release()
+    c = _claim(job, store, extractor, unit)
+    if isinstance(c, UnitResult):
+        return c
+    return _extract(job, store, extractor, c).result()
 
 
 def _reason(job: ExtractJob, unit: UnitSpec, err: Exception) -> str:
@@ -363,32 +434,65 @@ def run_local(
     Units another live worker holds are revisited until they are committed or their lease goes
     stale (then taken over), so independent processes on several machines can share a store.
     """
-    set_torch_threads(job, 1)
-    extractor = extractor or Extractor(job, store)
     todo = pending_units(store)
     results: dict[str, UnitResult] = {}
+    if not todo:
+        return []
+    set_torch_threads(job, 1)
+    extractor = extractor or Extractor(job, store)
     bar = _bar(len(todo), progress)
     samples, t0 = 0, time.perf_counter()
+
+    def record(r: UnitResult) -> None:
+        nonlocal samples
+        results[r.unit] = r
+        samples += r.samples
+        _tick(bar, r, samples, t0)
+
     while todo:
-        busy = []
-        for unit in todo:
-            r = run_unit(job, store, extractor, unit)
-            if r.status == "busy":
-                busy.append(unit)
-                continue
-            results[unit.id] = r
-            samples += r.samples
-            _tick(bar, r, samples, t0)
+        busy = _one_pass(job, store, extractor, todo, record)
         todo = [u for u in busy if not store.is_committed(u.id)]
         for u in busy:
             if store.is_committed(u.id):
-                results[u.id] = UnitResult(u.id, "skipped")
-                _tick(bar, results[u.id], samples, t0)
+                record(UnitResult(u.id, "skipped"))
         if todo:
             time.sleep(min(2.0, job.lease_timeout_s / 4))
     if bar is not None:
         bar.close()
     return list(results.values())
+
+
+def _one_pass(job, store, extractor, todo: list[UnitSpec], record) -> list[UnitSpec]:
+    """Go through `todo` once, pipelined: while unit k encodes here, the I/O thread decodes unit
+    k+1 and writes (then commits) unit k's chunks. Returns the units other workers held."""
+    busy: list[UnitSpec] = []
+    by_id = {u.id: u for u in todo}
+    queue = iter(todo)
+
+    def next_claim() -> _Claimed | None:
+        # the next unit this worker gets; busy ones set aside, committed ones recorded
+        for unit in queue:
+            c = _claim(job, store, extractor, unit)
+            if isinstance(c, _Claimed):
+                return c
+            busy.append(unit) if c.status == "busy" else record(c)
+        return None
+
+    def settle(f: Future | None) -> None:
+        if f is not None:
+            r = f.result()
+            busy.append(by_id[r.unit]) if r.status == "busy" else record(r)
+
+    committing: Future | None = None  # the previous unit's commit, running on the I/O thread
+    upcoming = next_claim()
+    while upcoming is not None:
+        current = upcoming
+        upcoming = next_claim()  # claim the next unit; it decodes while this one encodes
+        finishing = _extract(job, store, extractor, current)
+        settle(committing)
+        committing = finishing
+    settle(committing)
+    return busy
 
 
 def _bar(total: int, progress: bool):

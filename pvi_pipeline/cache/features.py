@@ -8,6 +8,7 @@ are index arithmetic over the episode's already decoded frames (each frame decod
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -76,6 +77,18 @@ def _check_finite(x, episode: Episode, field: str, first_anchor: int) -> None:
         )
 
 
+def gather_windows(per_view: list[np.ndarray], windows: np.ndarray) -> np.ndarray:
+    """Window clips from each view's decoded frames, one copy per view.
+
+    per_view: V arrays uint8 [T_ep, H, W, 3]; windows: int [B, T] frame indices.
+    Returns uint8 [B, V, T, H, W, 3] (C-contiguous, the encoders' layout)."""
+    b, t = windows.shape
+    clip = np.empty((b, len(per_view), t, *per_view[0].shape[1:]), dtype=np.uint8)
+    for v, frames in enumerate(per_view):
+        clip[:, v] = frames[windows]
+    return clip
+
+
 def extract_episode_features(
     episode: Episode,
     encoders: list[Any],
@@ -85,6 +98,7 @@ def extract_episode_features(
     *,
     batch_size: int = 16,
     timings: dict[str, float] | None = None,
+    sink: Callable[[str, int, np.ndarray], None] | None = None,
 ) -> dict[str, np.ndarray]:
     """All per-sample arrays of one episode, in the cache's stored dtypes.
 
@@ -97,8 +111,13 @@ def extract_episode_features(
         state         [n, S_dim] float32 (raw; the loader normalizes with the cache stats)
         action        [n, horizon, A] float32, action_mask [n, horizon] bool
         episode_index, frame_index, task_index  [n] int64
-    `timings` (optional) accumulates "encode_s" (time inside encoder/VLM forwards) and
-    "total_s". Raises DatasetError (episode, file, field) on mismatched lengths or NaN/inf.
+    With `sink`, the large outputs (encoder tokens, vl_embs) are handed to
+    `sink(name, first_sample, block)` batch by batch as they are computed (so a writer can store
+    them while the next batch encodes) and left out of the returned dict.
+    `timings` (optional) accumulates seconds: "encode_s" (inside encoder/VLM `encode()` calls,
+    their preprocessing included; also per model as "encode_<name>_s"), "gather_s" (window
+    clips from the decoded frames) and "total_s". Raises DatasetError (episode, file, field) on
+    mismatched lengths or NaN/inf.
     """
     import torch
 
@@ -106,8 +125,7 @@ def extract_episode_features(
 
     start = time.perf_counter()
     _check_episode(episode)
-    views = episode_views(episode)
-    frames = np.stack([episode.frames[v] for v in views], axis=1)  # [T_ep, V, H, W, 3]
+    per_view = [episode.frames[v] for v in episode_views(episode)]  # V x [T_ep, H, W, 3]
     ts = episode.timestamp
     anchor = anchors(len(episode), anchor_stride)
     windows = np.stack([window_frame_indices(ts, int(t), window_spec) for t in anchor])  # [n, T]
@@ -116,31 +134,37 @@ def extract_episode_features(
     outputs: dict[str, list[np.ndarray]] = {enc.name: [] for enc in encoders}
     if vlm is not None:
         outputs[VLM_FEATURE], outputs["vl_mask"] = [], []
-    encode_s = 0.0
+    spent: dict[str, float] = {"gather_s": 0.0}
+
+    def timed(key: str, fn, *args):
+        t0 = time.perf_counter()
+        out = fn(*args)
+        spent[key] = spent.get(key, 0.0) + time.perf_counter() - t0
+        return out
+
+    def emit(name: str, lo: int, block: np.ndarray) -> None:
+        if sink is not None:
+            sink(name, lo, block)
+        else:
+            outputs[name].append(block)
+
     for lo in range(0, len(anchor), batch_size):
-        idx = windows[lo : lo + batch_size]  # [B, T]
-        clip = torch.from_numpy(
-            np.ascontiguousarray(frames[idx].transpose(0, 2, 1, 3, 4, 5))
-        )  # [B, V, T, H, W, 3]
+        clip = torch.from_numpy(timed("gather_s", gather_windows, per_view, windows[lo : lo + batch_size]))
         for enc in encoders:
-            t0 = time.perf_counter()
-            out = enc.encode(clip)  # [B, N, d_E]
-            encode_s += time.perf_counter() - t0
+            out = timed(f"encode_{enc.name}_s", enc.encode, clip)  # [B, N, d_E]
             _check_finite(out, episode, enc.name, int(anchor[lo]))
-            outputs[enc.name].append(to_stored(out))
+            emit(enc.name, lo, to_stored(out))
         if vlm is not None:
             current = torch.from_numpy(
-                np.ascontiguousarray(frames[anchor[lo : lo + batch_size]])
+                timed("gather_s", gather_windows, per_view, anchor[lo : lo + batch_size, None])[:, :, 0]
             )  # [B, V, H, W, 3]
-            t0 = time.perf_counter()
-            emb, mask = vlm.encode(current, [episode.task] * len(current))  # [B, S, D], [B, S]
-            encode_s += time.perf_counter() - t0
+            emb, mask = timed(f"encode_{VLM_FEATURE}_s", vlm.encode, current, [episode.task] * len(current))
             _check_finite(emb, episode, VLM_FEATURE, int(anchor[lo]))
-            outputs[VLM_FEATURE].append(to_stored(emb))
-            outputs["vl_mask"].append(mask.cpu().numpy().astype(bool))
+            emit(VLM_FEATURE, lo, to_stored(emb))  # [B, S, D]
+            outputs["vl_mask"].append(mask.cpu().numpy().astype(bool))  # [B, S]
 
     n = len(anchor)
-    result = {name: np.concatenate(parts) for name, parts in outputs.items()}
+    result = {name: np.concatenate(parts) for name, parts in outputs.items() if parts}
     result["state"] = np.ascontiguousarray(episode.state[anchor], dtype=np.float32)
     result["action"] = np.stack([c for c, _ in chunks]).astype(np.float32)
     result["action_mask"] = np.stack([m for _, m in chunks]).astype(bool)
@@ -148,6 +172,8 @@ def extract_episode_features(
     result["frame_index"] = anchor
     result["task_index"] = np.full(n, episode.task_index, dtype=np.int64)
     if timings is not None:
-        timings["encode_s"] = timings.get("encode_s", 0.0) + encode_s
-        timings["total_s"] = timings.get("total_s", 0.0) + time.perf_counter() - start
+        spent["encode_s"] = sum(v for k, v in spent.items() if k.startswith("encode_"))
+        spent["total_s"] = time.perf_counter() - start
+        for k, v in spent.items():
+            timings[k] = timings.get(k, 0.0) + v
     return result

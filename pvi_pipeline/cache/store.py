@@ -11,7 +11,7 @@
 Create-then-fill: `CacheStore.create` (the coordinator, once) builds the whole hierarchy in a
 temporary sibling folder and renames it into place, so concurrent creators cannot interleave
 (zarr's own creation is check-then-write; reference zarr_cache_bench.md §4.5). Workers only add
-their own `ep_<unit>` arrays, each written in a temp folder, fsynced and renamed: two workers never
+their own `ep_<unit>` arrays, each written in a temp folder, synced once per unit and renamed: two workers never
 write the same file, and a reader never sees half a unit.
 """
 
@@ -53,24 +53,13 @@ def _fill_value(dtype: str) -> Any:
     return -1
 
 
-def _fsync_tree(folder: Path) -> None:
-    """fsync every file and folder below `folder` (zarr itself never fsyncs; §4.1)."""
-    for dirpath, _dirs, files in os.walk(folder):
-        for name in files:
-            fd = os.open(os.path.join(dirpath, name), os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-        _fsync_dir(Path(dirpath))
+def sync_to_disk() -> None:
+    """Flush every written file to disk, once per unit (zarr itself never fsyncs; §4.1).
 
-
-def _fsync_dir(folder: Path) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    One `os.sync()` is one journal commit; an fsync per chunk file is one each. Measured on the
+    2-core test machine: 160 files of 25 KB took 240-380 ms with per-file fsync, 10-16 ms with
+    os.sync() (reference zarr_cache_bench.md §4.7 step 3 does the same)."""
+    os.sync()
 
 
 class CacheStore:
@@ -126,7 +115,7 @@ class CacheStore:
             root.create_group(name)
         Ledger.initialize(tmp, [u.model_dump() for u in units])
         _write_manifest(tmp, [])
-        _fsync_tree(tmp)
+        sync_to_disk()
         try:
             os.rename(tmp, path)
         except OSError:
@@ -221,6 +210,10 @@ class CacheStore:
                 if entry == array_name(unit) or entry.startswith(f".tmp-{array_name(unit)}-"):
                     shutil.rmtree(folder / entry, ignore_errors=True)
 
+    def unit_writer(self, unit: UnitSpec) -> UnitWriter:
+        """A writer for one unit's arrays (stream large features in, then `commit`)."""
+        return UnitWriter(self, unit)
+
     def write_unit(
         self,
         unit: UnitSpec,
@@ -231,76 +224,7 @@ class CacheStore:
     ) -> dict[str, Any]:
         """Write, publish and mark one unit. `arrays`: feature -> [num_samples, *shape] in the
         stored dtype. Returns the done marker. Raises LeaseLost if `lease` was taken over."""
-        import zarr
-        from zarr.codecs import BloscCodec
-
-        specs = self.layout.features
-        missing = set(specs) - set(arrays)
-        if missing or set(arrays) - set(specs):
-            raise ValueError(
-                f"unit {unit.id}: features {sorted(arrays)} do not match the store's {sorted(specs)}"
-            )
-        for name, spec in specs.items():
-            a = arrays[name]
-            want = (unit.num_samples, *spec.shape)
-            if tuple(a.shape) != want or str(a.dtype) != spec.dtype:
-                raise ValueError(
-                    f"unit {unit.id}, feature {name}: got {a.dtype}{list(a.shape)}, expected {spec.dtype}{list(want)}"
-                )
-
-        self.clear_unit(unit.id)
-        compressors = (
-            [BloscCodec(cname="zstd", clevel=1, shuffle="shuffle", typesize=2, blocksize=1 << 20)]
-            if self.layout.compress
-            else None
-        )
-        tmps: dict[str, Path] = {}
-        try:
-            for name, spec in specs.items():
-                tmp = self.path / name / f".tmp-{array_name(unit.id)}-{uuid.uuid4().hex[:12]}"
-                tmps[name] = tmp
-                data = arrays[name]
-                per_sample = (1, *spec.shape)
-                arr = zarr.create_array(
-                    store=str(tmp),
-                    shape=data.shape,
-                    chunks=per_sample,
-                    # small features: the whole episode in one shard file, written in one call
-                    shards=None if spec.large else data.shape,
-                    dtype=spec.dtype,
-                    fill_value=_fill_value(spec.dtype),
-                    compressors=compressors if spec.large else None,
-                    chunk_key_encoding={"name": "default", "separator": "."},
-                    attributes={"logical_dtype": spec.logical_dtype, "unit": unit.id},
-                    config={"write_empty_chunks": True},
-                    zarr_format=3,
-                )
-                arr[...] = data
-            for tmp in tmps.values():
-                _fsync_tree(tmp)
-            if lease is not None and not lease.is_current():
-                raise LeaseLost(f"unit {unit.id}: lease taken over by another worker")
-            for name, tmp in tmps.items():
-                os.rename(tmp, self.path / name / array_name(unit.id))
-            for name in tmps:
-                _fsync_dir(self.path / name)
-        except BaseException:
-            for tmp in tmps.values():
-                shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        marker = {
-            "unit": unit.id,
-            "dataset_index": unit.dataset_index,
-            "episode_index": unit.episode_index,
-            "num_samples": unit.num_samples,
-            "frame_index": [int(i) for i in arrays["frame_index"]],
-            "task_index": [int(i) for i in arrays["task_index"]],
-            "bytes": int(sum(a.nbytes for a in arrays.values())),
-            "committed_at": time.time(),
-            "fingerprint": self.fingerprint,
-        } | (extra or {})
-        self.ledger.mark_done(unit.id, marker)
-        return marker
+        return self.unit_writer(unit).commit(arrays, lease=lease, extra=extra)
 
     def rebuild_manifest(self):
         """Regenerate manifest.parquet from the done markers (never appended; §4.7)."""
@@ -329,6 +253,146 @@ class CacheStore:
                     p.unlink(missing_ok=True)
                     removed += 1
         return removed
+
+
+class UnitWriter:
+    """Writes one unit into `<feature>/.tmp-ep_<unit>-<uuid>/` folders, then publishes it at once.
+
+        w = store.unit_writer(unit)
+        w.write("vjepa2", lo, block)        # large features, any sample ranges, as they come
+        marker = w.commit(rest, lease=...)   # every other feature; sync, rename, done marker
+
+    Not thread-safe: call it from one thread at a time (extract uses one I/O thread). Every
+    sample of a streamed feature must have been written before `commit`, so a chunk can never
+    be missing (it would read as fill). On any error the temp folders are removed.
+    """
+
+    def __init__(self, store: CacheStore, unit: UnitSpec):
+        self.store, self.unit = store, unit
+        self.tmps: dict[str, Path] = {}
+        self._arrays: dict[str, Any] = {}
+        self._covered: dict[str, np.ndarray] = {}  # feature -> which samples were written
+        self.write_s = 0.0
+        store.clear_unit(unit.id)
+
+    def _check(self, name: str, data: np.ndarray, rows: int) -> None:
+        spec = self.store.layout.features.get(name)
+        if spec is None:
+            raise ValueError(f"unit {self.unit.id}: feature {name} is not in the store")
+        want = (rows, *spec.shape)
+        if tuple(data.shape) != want or str(data.dtype) != spec.dtype:
+            raise ValueError(
+                f"unit {self.unit.id}, feature {name}: got {data.dtype}{list(data.shape)}, "
+                f"expected {spec.dtype}{list(want)}"
+            )
+
+    def _array(self, name: str):
+        if name not in self._arrays:
+            import zarr
+            from zarr.codecs import BloscCodec
+
+            spec = self.store.layout.features[name]
+            shape = (self.unit.num_samples, *spec.shape)
+            compress = self.store.layout.compress and spec.large
+            tmp = self.store.path / name / f".tmp-{array_name(self.unit.id)}-{uuid.uuid4().hex[:12]}"
+            self.tmps[name] = tmp
+            self._arrays[name] = zarr.create_array(
+                store=str(tmp),
+                shape=shape,
+                chunks=(1, *spec.shape),
+                # small features: the whole episode in one shard file, written in one call
+                shards=None if spec.large else shape,
+                dtype=spec.dtype,
+                fill_value=_fill_value(spec.dtype),
+                compressors=[
+                    BloscCodec(cname="zstd", clevel=1, shuffle="shuffle", typesize=2, blocksize=1 << 20)
+                ]
+                if compress
+                else None,
+                chunk_key_encoding={"name": "default", "separator": "."},
+                attributes={"logical_dtype": spec.logical_dtype, "unit": self.unit.id},
+                config={"write_empty_chunks": True},
+                zarr_format=3,
+            )
+            self._covered[name] = np.zeros(self.unit.num_samples, dtype=bool)
+        return self._arrays[name]
+
+    def write(self, name: str, lo: int, data: np.ndarray) -> None:
+        """Samples [lo, lo + len(data)) of a large feature (whole chunks: one file per sample)."""
+        if not self.store.layout.features[name].large:
+            raise ValueError(f"unit {self.unit.id}: {name} is written whole by commit(), not streamed")
+        self._check(name, data, len(data))
+        if lo < 0 or lo + len(data) > self.unit.num_samples:
+            raise ValueError(f"unit {self.unit.id}, feature {name}: rows {lo}..{lo + len(data)} out of range")
+        t0 = time.perf_counter()
+        try:
+            self._array(name)[lo : lo + len(data)] = data
+        except BaseException:
+            self.abort()
+            raise
+        self._covered[name][lo : lo + len(data)] = True
+        self.write_s += time.perf_counter() - t0
+
+    def abort(self) -> None:
+        for tmp in self.tmps.values():
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    def commit(
+        self,
+        arrays: dict[str, np.ndarray],
+        *,
+        lease: Lease | None = None,
+        extra: dict[str, Any] | None = None,
+    ) -> dict[str, Any]:
+        """Write the features not streamed yet (`arrays`: feature -> [num_samples, *shape]), sync
+        once, check the lease, rename every temp folder into place, write the done marker.
+        Returns the marker (its "timings" get write_s / sync_s). Raises LeaseLost."""
+        unit, specs = self.unit, self.store.layout.features
+        streamed = {n for n in self._arrays if specs[n].large}
+        given = set(arrays)
+        if given & streamed or (given | streamed) != set(specs):
+            raise ValueError(
+                f"unit {unit.id}: features {sorted(given | streamed)} do not match the store's {sorted(specs)}"
+            )
+        for name, data in arrays.items():
+            self._check(name, data, unit.num_samples)
+        gaps = [n for n in streamed if not self._covered[n].all()]
+        if gaps:
+            raise ValueError(f"unit {unit.id}: samples of {sorted(gaps)} were never written")
+        try:
+            t0 = time.perf_counter()
+            for name, data in arrays.items():
+                self._array(name)[...] = data
+            t1 = time.perf_counter()
+            sync_to_disk()
+            t2 = time.perf_counter()
+            if lease is not None and not lease.is_current():
+                raise LeaseLost(f"unit {unit.id}: lease taken over by another worker")
+            for name, tmp in self.tmps.items():
+                os.rename(tmp, self.store.path / name / array_name(unit.id))
+        except BaseException:
+            self.abort()
+            raise
+        # A crash before the marker is durable leaves renamed but unmarked arrays: not committed
+        # (is_committed needs both), cleared and redone on the next run.
+        extra = dict(extra or {})
+        extra["timings"] = dict(extra.get("timings", {})) | {
+            "write_s": self.write_s + (t1 - t0),
+            "sync_s": t2 - t1,
+        }
+        marker = {
+            "unit": unit.id,
+            "dataset_index": unit.dataset_index,
+            "episode_index": unit.episode_index,
+            "num_samples": unit.num_samples,
+            "frame_index": [int(i) for i in arrays["frame_index"]],
+            "task_index": [int(i) for i in arrays["task_index"]],
+            "bytes": int(sum(self._covered[n].size * specs[n].bytes_per_sample for n in specs)),
+            "committed_at": time.time(),
+            "fingerprint": self.store.fingerprint,
+        } | extra
+        self.store.ledger.mark_done(unit.id, marker)
+        return marker
 
 
 def _write_manifest(root: Path, markers: list[dict[str, Any]]):

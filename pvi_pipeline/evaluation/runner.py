@@ -141,7 +141,8 @@ def execute_unit(cfg_json: str, facts_json: str, unit: RolloutUnit) -> rollouts_
     if unit.record_video:
         rel = (
             Path("videos")
-            / f"{facts['task_groups'][unit.task]}_{unit.task}"
+            # LeRobot's <task group>_<task> folder; a family such as "press/switch" must not nest.
+            / f"{facts['task_groups'][unit.task].replace('/', '-')}_{unit.task}"
             / f"eval_episode_{unit.episode_ix}.mp4"
         )
         path = Path(cfg.out) / rel

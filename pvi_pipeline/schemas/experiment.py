@@ -64,6 +64,7 @@ class EvalConfig(_Strict):
     seed: int = 100_000
     workers: int = 1
     action_steps: int | None = None
+    max_steps: int | None = None  # cap on env steps per rollout (default: the task's own)
     videos: int = 2
 
 

@@ -32,7 +32,9 @@ def load_experiment(name_or_path: str) -> ExperimentConfig:
     if not path.suffix:
         known = builtin_experiments()
         if name_or_path not in known:
-            raise UserError(f"unknown experiment {name_or_path!r}; built-in: {', '.join(sorted(known))}, or pass a .json file")
+            raise UserError(
+                f"unknown experiment {name_or_path!r}; built-in: {', '.join(sorted(known))}, or pass a .json file"
+            )
         path = known[name_or_path]
     if not path.exists():
         raise UserError(f"{path}: experiment config not found")
@@ -77,8 +79,18 @@ def plan_experiment(cfg: ExperimentConfig, root: Path, scheduler: str | None = N
     plan.add(
         Step(
             "demos",
-            ["demos", *task_flags, "--episodes", str(demos.episodes), "--seed", str(demos.seed),
-             "--image-size", demos.image_size, "--out", str(dataset)],
+            [
+                "demos",
+                *task_flags,
+                "--episodes",
+                str(demos.episodes),
+                "--seed",
+                str(demos.seed),
+                "--image-size",
+                demos.image_size,
+                "--out",
+                str(dataset),
+            ],
             dataset,
         )
     )
@@ -90,20 +102,57 @@ def plan_experiment(cfg: ExperimentConfig, root: Path, scheduler: str | None = N
         return plan.add(
             Step(
                 "extract",
-                ["extract", "--dataset", str(dataset), "--out", str(cache), *enc_flags, "--vlm", ex.vlm,
-                 "--frames", str(ex.frames), "--anchor-stride", str(ex.anchor_stride), *sched],
+                [
+                    "extract",
+                    "--dataset",
+                    str(dataset),
+                    "--out",
+                    str(cache),
+                    *enc_flags,
+                    "--vlm",
+                    ex.vlm,
+                    "--frames",
+                    str(ex.frames),
+                    "--anchor-stride",
+                    str(ex.anchor_stride),
+                    *sched,
+                ],
                 cache,
             )
         )
 
     def train_flags(tc) -> list[str]:
-        return ["--steps", str(tc.steps), "--batch-size", str(tc.batch_size), "--lr", str(tc.lr),
-                "--preset", tc.preset, "--seed", str(tc.seed)]
+        return [
+            "--steps",
+            str(tc.steps),
+            "--batch-size",
+            str(tc.batch_size),
+            "--lr",
+            str(tc.lr),
+            "--preset",
+            tc.preset,
+            "--seed",
+            str(tc.seed),
+        ]
 
     def base_for(cache: Path) -> Path:
         run = root / "runs" / f"base-{_hash(str(cache), cfg.base.key())}"
-        return plan.add(Step("train base", ["train", "--cache", str(cache), "--method", "base",
-                                            "--out", str(run), *train_flags(cfg.base)], run))
+        return plan.add(
+            Step(
+                "train base",
+                [
+                    "train",
+                    "--cache",
+                    str(cache),
+                    "--method",
+                    "base",
+                    "--out",
+                    str(run),
+                    *train_flags(cfg.base),
+                ],
+                run,
+            )
+        )
 
     eval_tasks = cfg.eval.tasks or demos.tasks
     # The base policy sees only VLM embeddings, state and action, which every cache of this demo
@@ -112,8 +161,18 @@ def plan_experiment(cfg: ExperimentConfig, root: Path, scheduler: str | None = N
     for run_cfg in cfg.runs:
         cache = cache_for(cfg.extract_for(run_cfg))
         run = root / "runs" / f"{run_cfg.method}-{_hash(str(base), cfg.finetune.key(), _run_key(run_cfg))}"
-        argv = ["train", "--cache", str(cache), "--method", run_cfg.method, "--init", str(base),
-                "--out", str(run), *train_flags(cfg.finetune)]
+        argv = [
+            "train",
+            "--cache",
+            str(cache),
+            "--method",
+            run_cfg.method,
+            "--init",
+            str(base),
+            "--out",
+            str(run),
+            *train_flags(cfg.finetune),
+        ]
         argv += [a for x in run_cfg.aux for a in ("--aux", x)]
         if not run_cfg.zero_init:
             argv.append("--no-zero-init")
@@ -123,19 +182,41 @@ def plan_experiment(cfg: ExperimentConfig, root: Path, scheduler: str | None = N
 
         ev = cfg.eval
         out = root / "evals" / f"{run.name}-{ev.key()}"
-        eargv = ["eval", "--run", str(run), "--task", ",".join(eval_tasks), "--episodes", str(ev.episodes),
-                 "--seed", str(ev.seed), "--workers", str(ev.workers), "--videos", str(ev.videos),
-                 "--out", str(out), *sched]
+        eargv = [
+            "eval",
+            "--run",
+            str(run),
+            "--task",
+            ",".join(eval_tasks),
+            "--episodes",
+            str(ev.episodes),
+            "--seed",
+            str(ev.seed),
+            "--workers",
+            str(ev.workers),
+            "--videos",
+            str(ev.videos),
+            "--out",
+            str(out),
+            *sched,
+        ]
         if ev.action_steps:
             eargv += ["--action-steps", str(ev.action_steps)]
+        if ev.max_steps:
+            eargv += ["--max-steps", str(ev.max_steps)]
         plan.evals[run_cfg.name] = plan.add(Step(f"eval {run_cfg.name}", eargv, out))
 
     # The report labels each column by its folder name: link the evals under the run names.
     exp_dir = root / "experiments" / cfg.name
     plan.report = exp_dir / "report"
     links = [exp_dir / "evals" / name for name in plan.evals]
-    plan.steps.append(Step("report", ["report", *map(str, links), "--out", str(plan.report),
-                                      "--baseline", cfg.baseline], plan.report))
+    plan.steps.append(
+        Step(
+            "report",
+            ["report", *map(str, links), "--out", str(plan.report), "--baseline", cfg.baseline],
+            plan.report,
+        )
+    )
     return plan
 
 
@@ -161,28 +242,76 @@ def run_cli(argv: list[str]) -> None:
     typer.main.get_command(app).main(args=argv, prog_name="pvi-pipeline", standalone_mode=False)
 
 
-def run_plan(plan: Plan, cfg: ExperimentConfig, root: Path) -> None:
+def _argv_now(step: Step) -> list[str]:
+    argv = list(step.argv)
+    if argv[0] == "train" and step.output.exists():
+        argv.append("--resume")  # a run dir left by an earlier (possibly killed) attempt
+    return argv
+
+
+def _is_finetune(step: Step) -> bool:
+    return step.argv[0] == "train" and "--init" in step.argv
+
+
+def run_plan(plan: Plan, cfg: ExperimentConfig, root: Path, scheduler: str | None = None) -> None:
+    """Run the steps in order. With a Dask scheduler, the fine-tunes (independent of each other
+    once the base run exists) run concurrently on the cluster; extract and eval spread their own
+    work units over it through their `--scheduler` flag."""
     exp_dir = root / "experiments" / cfg.name
     exp_dir.mkdir(parents=True, exist_ok=True)
     (exp_dir / "experiment.json").write_text(cfg.model_dump_json(indent=2))
-    (exp_dir / "plan.txt").write_text("\n".join("pvi-pipeline " + " ".join(s.argv) for s in plan.steps) + "\n")
-    for i, step in enumerate(plan.steps, 1):
-        argv = list(step.argv)
-        if argv[0] == "train" and step.output.exists():
-            argv.append("--resume")  # a run dir left by an earlier (possibly killed) attempt
-        if argv[0] == "report":
-            _link_evals(plan, exp_dir)
-        typer.secho(f"[{i}/{len(plan.steps)}] {step.title}: pvi-pipeline {' '.join(argv)}", bold=True)
-        t0 = time.perf_counter()
-        run_cli(argv)
-        typer.echo(f"  done in {time.perf_counter() - t0:.1f} s -> {step.output}")
+    (exp_dir / "plan.txt").write_text(
+        "\n".join("pvi-pipeline " + " ".join(s.argv) for s in plan.steps) + "\n"
+    )
+    steps = list(plan.steps)
+    i = 0
+    while i < len(steps):
+        step = steps[i]
+        if scheduler and _is_finetune(step):
+            batch = [s for s in steps[i:] if _is_finetune(s)]
+            _run_on_cluster(batch, scheduler)
+            steps = [s for s in steps if s not in batch[1:]]
+        else:
+            argv = _argv_now(step)
+            if argv[0] == "report":
+                _link_evals(plan, exp_dir)
+            typer.secho(f"[{i + 1}/{len(steps)}] {step.title}: pvi-pipeline {' '.join(argv)}", bold=True)
+            t0 = time.perf_counter()
+            run_cli(argv)
+            typer.echo(f"  done in {time.perf_counter() - t0:.1f} s -> {step.output}")
+        i += 1
+
+
+def _run_on_cluster(batch: list[Step], scheduler: str) -> None:
+    from distributed import Client
+
+    argvs = [_argv_now(s) for s in batch]
+    for argv in argvs:
+        typer.secho(f"[dask] pvi-pipeline {' '.join(argv)}", bold=True)
+    t0 = time.perf_counter()
+    with Client(scheduler) as client:
+        client.gather(client.map(run_cli, argvs, pure=False))
+    typer.echo(f"  {len(batch)} fine-tunes done on the cluster in {time.perf_counter() - t0:.1f} s")
 
 
 def command(
-    name: str = typer.Argument(..., help="Built-in study (injection, encoders, frames, stabilization, multitask, quickstart) or a .json config."),
-    out: Path = typer.Option(Path("experiments_out"), "--out", help="Root folder shared by all studies: datasets, caches and runs are reused across them."),
-    scale: float = typer.Option(1.0, "--scale", help="Multiply demos per task, training steps and rollouts by this factor."),
-    scheduler: str = typer.Option(None, "--scheduler", help="Dask scheduler address (tcp://HOST:PORT) for extract and eval work."),
+    name: str = typer.Argument(
+        ...,
+        help="Built-in study (injection, encoders, frames, stabilization, multitask, quickstart) or a .json config.",
+    ),
+    out: Path = typer.Option(
+        Path("experiments_out"),
+        "--out",
+        help="Root folder shared by all studies: datasets, caches and runs are reused across them.",
+    ),
+    scale: float = typer.Option(
+        1.0, "--scale", help="Multiply demos per task, training steps and rollouts by this factor."
+    ),
+    scheduler: str = typer.Option(
+        None,
+        "--scheduler",
+        help="Dask scheduler address (tcp://HOST:PORT): extract and eval units and the fine-tunes run on the cluster.",
+    ),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the planned commands and exit."),
 ) -> None:
     """Run one of the paper's studies at a chosen scale, reusing every artifact it can.
@@ -197,5 +326,5 @@ def command(
         for s in plan.steps:
             typer.echo("pvi-pipeline " + " ".join(s.argv))
         return
-    run_plan(plan, cfg, out)
+    run_plan(plan, cfg, out, scheduler)
     typer.secho(f"report: {plan.report / 'report.md'}", fg=typer.colors.GREEN)

@@ -14,8 +14,14 @@ import typer
 
 
 def command(
-    out: Path = typer.Option(Path("quickstart_out"), "--out", help="Folder for every artifact (datasets, cache, runs, evals, report)."),
-    scale: float = typer.Option(1.0, "--scale", help="Multiply demos, training steps and rollouts (e.g. 0.2 for a smoke run)."),
+    out: Path = typer.Option(
+        Path("quickstart_out"),
+        "--out",
+        help="Folder for every artifact (datasets, cache, runs, evals, report).",
+    ),
+    scale: float = typer.Option(
+        1.0, "--scale", help="Multiply demos, training steps and rollouts (e.g. 0.2 for a smoke run)."
+    ),
 ) -> None:
     """Run demos → extract → train base → fine-tune none and PVI → eval → report, on CPU.
 

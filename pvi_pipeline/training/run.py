@@ -116,24 +116,25 @@ def _checkpoint_at(run_dir: Path, step: int | None) -> Checkpoint:
 
 
 def _load_method_weights(policy, trainable, tensors: dict, source: Path, method: str) -> None:
-    """Put a fine-tune checkpoint's tensors into `policy`; the key set must be exactly the saved one."""
-    if hasattr(policy, "checkpoint_names"):  # trainable set plus new frozen parts (frozen projector)
-        names = set(policy.checkpoint_names())
-    else:
-        names = {n for n, _ in trainable}
-    if names != set(tensors):
+    """Put a fine-tune checkpoint's tensors into `policy`: every trainable tensor must be there, and
+    nothing but those and the method's new frozen parts (a frozen projector; runs saved before
+    those were stored rebuild them from the method's fixed seed)."""
+    required = {n for n, _ in trainable}
+    allowed = set(policy.checkpoint_names()) if hasattr(policy, "checkpoint_names") else required
+    missing, unexpected = sorted(required - set(tensors)), sorted(set(tensors) - allowed - required)
+    if missing or unexpected:
         raise UserError(
-            f"{source}: holds {len(tensors)} tensors, method {method} stores {len(names)}; "
-            f"missing {sorted(names - set(tensors))[:3]}, unexpected {sorted(set(tensors) - names)[:3]}"
+            f"{source}: holds {len(tensors)} tensors, method {method} trains {len(required)}; "
+            f"missing {missing[:3]}, unexpected {unexpected[:3]}"
         )
     params = dict(policy.named_parameters())
     with torch.no_grad():
-        for n in names:
-            if tuple(tensors[n].shape) != tuple(params[n].shape):
+        for n, value in tensors.items():
+            if tuple(value.shape) != tuple(params[n].shape):
                 raise UserError(
-                    f"{source}: tensor {n} has shape {tuple(tensors[n].shape)}, the policy expects {tuple(params[n].shape)}"
+                    f"{source}: tensor {n} has shape {tuple(value.shape)}, the policy expects {tuple(params[n].shape)}"
                 )
-            params[n].copy_(tensors[n])
+            params[n].copy_(value)
 
 
 def load_run(run_dir: str | Path, device: str | torch.device = "cpu", step: int | None = None) -> LoadedRun:

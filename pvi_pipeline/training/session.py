@@ -202,8 +202,10 @@ def _resolve_groot_base(init: Path, cfg: TrainConfig, vlm_width: int, window: di
     try:
         tensors = load_groot_head(init, head)
     except UserError as err:
-        hint = "" if config_file else (
-            "; a reduced-size head needs a GR00T config.json (with action_head_cfg) beside the file"
+        hint = (
+            ""
+            if config_file
+            else ("; a reduced-size head needs a GR00T config.json (with action_head_cfg) beside the file")
         )
         raise UserError(f"{err}{hint}") from err
     ref = BaseRef(kind="groot", path=str(init.resolve()), identity=weights_identity(tensors))
@@ -329,10 +331,12 @@ def build_policy(cfg: TrainConfig, prepared: Prepared, rank: int, device: torch.
     return Built(policy, head, trainable, save)
 
 
-def make_loader(cfg: TrainConfig, record: RunRecord, info: distributed.DistInfo):
+def make_loader(cfg: TrainConfig, record: RunRecord, info: distributed.DistInfo, background: bool = True):
+    """This rank's share of each global batch from the caches; assembled on a background thread."""
     from pvi_pipeline.cache import CacheLoader
+    from pvi_pipeline.training.prefetch import BackgroundBatches
 
-    return CacheLoader(
+    loader = CacheLoader(
         cfg.caches,
         aux=record.aux,
         batch_size=cfg.batch_size // info.world_size,
@@ -341,6 +345,7 @@ def make_loader(cfg: TrainConfig, record: RunRecord, info: distributed.DistInfo)
         world_size=info.world_size,
         weights=cfg.task_weights,
     )
+    return BackgroundBatches(loader) if background else loader
 
 
 def _finished(out: Path, cfg: TrainConfig) -> LoopResult | None:
