@@ -141,3 +141,24 @@ def test_failed_marker_and_status(tmp_path):
     text = store_status(store.path)
     assert "1 done, 1 claimed, 1 failed, 0 pending" in text and "x.mp4" in text
     held.release()
+
+
+def test_streamed_writes_need_every_sample(tmp_path):
+    store, layout = _empty(tmp_path)
+    unit = store.units()[0]
+    arrays = synthetic_arrays(layout, unit)
+    rest = {k: v for k, v in arrays.items() if k != "vjepa2"}
+    partial = store.unit_writer(unit)
+    partial.write("vjepa2", 0, arrays["vjepa2"][:2])  # samples 2.. never arrive
+    with pytest.raises(ValueError, match="never written"):
+        partial.commit(rest)
+    assert not store.is_committed(unit.id)
+    assert [e for e in os.listdir(store.path / "vjepa2") if e != "zarr.json"] == []
+    writer = store.unit_writer(unit)
+    n = unit.num_samples
+    writer.write("vjepa2", 3, arrays["vjepa2"][3:])  # blocks in any order
+    writer.write("vjepa2", 0, arrays["vjepa2"][:3])
+    marker = writer.commit(rest)
+    assert store.is_committed(unit.id) and marker["num_samples"] == n
+    back = store.read_unit(unit.id)
+    assert all(np.array_equal(back[k], arrays[k]) for k in arrays)

@@ -59,8 +59,10 @@ def test_store_contents_and_rerun_is_noop(reference, dataset):
         "q99",
     }
     assert store.layout.features["vjepa2"].large and not store.layout.features["state"].large
+    t0 = time.perf_counter()
     text, failed = run(_job([dataset], out), progress=False)
-    assert failed == 0 and "0 units extracted now" in text
+    assert failed == 0 and "3 of 3 units already committed" in text
+    assert time.perf_counter() - t0 < 5.0  # no model loaded, nothing decoded
     assert array_digests(out) == digests
     assert "3 done, 0 claimed, 0 failed, 0 pending" in store_status(out)
 
@@ -116,6 +118,23 @@ def test_two_concurrent_workers_split_the_units(tmp_path, dataset, reference):
     assert sorted(done[0] + done[1]) == sorted(u.id for u in store.units())  # none lost, none twice
     store.rebuild_manifest()
     assert array_digests(out) == reference[1]
+
+
+def test_two_worker_processes_equal_one_worker(tmp_path, dataset, reference):
+    from pvi_pipeline.cache.extraction import run_workers
+
+    out = tmp_path / "procs.zarr"
+    job = _job([dataset], out)
+    store = prepare_store(job, make_plan(job))
+    results = run_workers(job, store, 2, progress=False)
+    done = [r.unit for r in results if r.status == "done"]
+    assert sorted(done) == sorted(u.id for u in store.units())  # each unit once, none lost
+    markers = store.ledger.done()
+    assert all(m["worker"]["pid"] != os.getpid() for m in markers.values())  # in the workers
+    store.rebuild_manifest()
+    assert array_digests(out) == reference[1]  # byte for byte the 1-worker store
+    assert store.manifest().equals(CacheStore.open(reference[0]).manifest())
+    assert list(out.rglob(".tmp-*")) == [] and store.ledger.claimed() == {}
 
 
 def test_dask_local_cluster_equals_local_run(tmp_path, dataset, reference):

@@ -5,16 +5,17 @@
     store = prepare_store(job, plan)           # coordinator: create once (or reopen)
     results = run_local(job, store)            # or run_workers(job, store, 4) / run_dask(job, store, addr)
 
-Every driver runs the same `run_unit`: claim the unit's lease, skip it if committed, load the
-episode (frames decoded once), `extract_episode_features`, `CacheStore.write_unit` (temp folder,
-fsync, rename, done marker), release. A failure marks the unit failed with the reason and
-leaves everything committed untouched.
+Every driver runs the same steps per unit: claim the unit's lease, skip it if committed, load
+the episode (frames decoded once, on the worker's I/O thread), `extract_episode_features` (on
+the main thread; large outputs stream to a `UnitWriter` on the I/O thread), commit (temp
+folders, one os.sync, rename, done marker), release. `run_local` pipelines units: the next one
+decodes and the previous one commits while the current one encodes. A failure marks the unit
+failed with the reason and leaves everything committed untouched.
 """
 
 from __future__ import annotations
 
 import hashlib
-import os
 import time
 import traceback
 from concurrent.futures import Future, ThreadPoolExecutor, wait
@@ -52,7 +53,7 @@ class ExtractJob(BaseModel):
     checkpoint_dir: str | None = None
     device: str = "cpu"
     batch_size: int = Field(16, ge=1, description="windows per encoder forward")
-    torch_threads: int | None = Field(None, description="per worker; default cores // workers")
+    torch_threads: int | None = Field(None, ge=1, description="per worker; default DEFAULT_TORCH_THREADS")
 
     def key(self) -> str:
         return hashlib.sha256(self.model_dump_json().encode()).hexdigest()[:12]
@@ -411,12 +412,24 @@ def _reason(job: ExtractJob, unit: UnitSpec, err: Exception) -> str:
     return f"{where}: {type(err).__name__}: {err} (at {Path(last.filename).name}:{last.lineno})"
 
 
-def set_torch_threads(job: ExtractJob, workers: int) -> int:
-    """Torch threads per worker: job.torch_threads, else cores // workers (never oversubscribe;
-    2 processes x 2 threads on 2 cores ran 3x slower, reference zarr_cache_bench.md §5.2)."""
+# Torch threads per extract worker unless --threads says otherwise. Measured with
+# bench/bench_extract.py (tiny presets, 3 views 96x128, T=8, 240 windows; steady windows/s from
+# first claim to last commit) on the 2-core test machine while ~7 engineers shared it (load
+# average 3.6-5), each config 4 times:
+#   1 worker  x 1 thread : 46, 78, 75, 82   (CPU 8.4-8.7 s)
+#   1 worker  x 2 threads: 95, 27, 5.6, 67  (CPU 10.4-25.9 s: OpenMP threads spin-wait on busy cores)
+#   2 workers x 1 thread : 62, 101, 27, 63  (plus 6-22 s to spawn the workers and load models)
+# One thread per worker had the best median and never collapsed; Dask's nanny forces 1 as well.
+# On an idle machine the reference (zarr_cache_bench.md §5.2) found 1 x 2 threads 1.7x faster
+# than 1 x 1: pass --threads 2 there. Never workers x threads > cores (3x slower, §5.2).
+DEFAULT_TORCH_THREADS = 1
+
+
+def set_torch_threads(job: ExtractJob) -> int:
+    """Set torch's intra-op threads of this worker process: job.torch_threads or the default."""
     import torch
 
-    n = job.torch_threads or max(1, (os.cpu_count() or 1) // max(1, workers))
+    n = job.torch_threads or DEFAULT_TORCH_THREADS
     torch.set_num_threads(n)
     return n
 
@@ -438,7 +451,7 @@ def run_local(
     results: dict[str, UnitResult] = {}
     if not todo:
         return []
-    set_torch_threads(job, 1)
+    set_torch_threads(job)
     extractor = extractor or Extractor(job, store)
     bar = _bar(len(todo), progress)
     samples, t0 = 0, time.perf_counter()
@@ -520,15 +533,14 @@ _WORKER: dict[str, tuple[CacheStore, Extractor]] = {}
 def _worker_state(job: ExtractJob) -> tuple[CacheStore, Extractor]:
     key = job.key()
     if key not in _WORKER:
+        set_torch_threads(job)  # Dask workers too (their nanny would leave 1 via OMP_NUM_THREADS)
         store = CacheStore.open(job.out, lease_timeout_s=job.lease_timeout_s)
         _WORKER[key] = (store, Extractor(job, store))
     return _WORKER[key]
 
 
-def _init_process(job_json: str, workers: int) -> None:
-    job = ExtractJob.model_validate_json(job_json)
-    set_torch_threads(job, workers)
-    _worker_state(job)
+def _init_process(job_json: str) -> None:
+    _worker_state(ExtractJob.model_validate_json(job_json))  # threads set, models loaded once
 
 
 def unit_task(job_json: str, unit_json: str) -> dict[str, Any]:
@@ -560,7 +572,7 @@ def run_workers(job: ExtractJob, store: CacheStore, workers: int, progress: bool
     todo = pending_units(store)
     job_json = job.model_dump_json()
     with ProcessPoolExecutor(
-        workers, mp_context=mp.get_context("spawn"), initializer=_init_process, initargs=(job_json, workers)
+        workers, mp_context=mp.get_context("spawn"), initializer=_init_process, initargs=(job_json,)
     ) as pool:
         results = _collect(
             pool.map(unit_task, [job_json] * len(todo), [u.model_dump_json() for u in todo]),
@@ -600,22 +612,23 @@ def _finish_busy(
     return list(by_id.values())
 
 
-def summarize(store: CacheStore, results: list[UnitResult]) -> tuple[str, int]:
-    """(summary text, number of failed units)."""
+def summarize(store: CacheStore, results: list[UnitResult], wall_s: float = 0.0) -> tuple[str, int]:
+    """(summary text, number of failed units). wall_s: how long the driver ran (units overlap in
+    time, so their own seconds do not add up to it)."""
     counts: dict[str, int] = {}
     for r in results:
         counts[r.status] = counts.get(r.status, 0) + 1
     failed = [r for r in results if r.status == "failed"]
     done = [r for r in results if r.status == "done"]
-    secs = sum(r.seconds for r in done)
     enc = sum(r.encode_s for r in done)
     committed = sum(1 for u in store.units() if store.ledger.is_done(u.id))
     lines = [
         f"{store.path}: {counts.get('done', 0)} units extracted now, {len(failed)} failed; "
         f"{committed} of {len(store.units())} units committed in the store"
         + (
-            f"; {sum(r.samples for r in done)} windows in {secs:.1f} s ({enc / secs:.0%} inside encoder forwards)"
-            if secs > 0
+            f"; {sum(r.samples for r in done)} windows in {wall_s:.1f} s "
+            f"({enc / wall_s:.0%} of it inside encoder/VLM encode() calls, summed over workers)"
+            if done and wall_s > 0
             else ""
         )
     ]

@@ -44,23 +44,32 @@ def store_status(path: str | os.PathLike) -> str:
     pending = [u for u in units if u.id not in committed and u.id not in live and u.id not in bad]
     samples_done = sum(done[u]["num_samples"] for u in committed)
     samples_all = sum(u.num_samples for u in units)
+    disk = _bytes_on_disk(store.path)
+    state = "complete" if len(committed) == len(units) else f"{len(committed) / max(1, len(units)):.0%} done"
+    models = [f"{n} ({e.get('preset') or e.get('model_type')})" for n, e in store.encoders.items()]
+    if store.vlm:
+        models.append(f"vl_embs ({store.vlm.get('preset') or store.vlm.get('model_type')})")
+    w, shrink = store.window, store.layout.shrink
     lines = [
-        f"cache {store.path}  fingerprint {store.fingerprint}",
+        f"cache {store.path}: {state}  (fingerprint {store.fingerprint})",
+        f"features: {', '.join(models) or 'none'}; window {w['num_frames']} frames at {w['sample_fps']:g} fps, "
+        f"anchor stride {shrink.anchor_stride}",
         f"units: {len(committed)} done, {len(live)} claimed, {len(bad)} failed, {len(pending)} pending "
         f"(of {len(units)}){f'; {len(stale)} stale leases' if stale else ''}",
-        f"samples: {samples_done} / {samples_all} committed; {human_bytes(_bytes_on_disk(store.path))} on disk",
+        f"samples: {samples_done} / {samples_all} committed; {human_bytes(disk)} on disk"
+        + (f" ({human_bytes(disk / samples_done)} per sample)" if samples_done else ""),
     ]
     times = sorted(done[u].get("committed_at", 0) for u in committed)
-    if len(times) >= 2 and samples_done < samples_all:
+    left = len(units) - len(committed) - len(bad)  # failed units wait for a re-run
+    if len(times) >= 2 and left > 0:
         span = times[-1] - times[0]
         rate = (len(times) - 1) / span if span > 0 else 0.0  # units per second over the run so far
-        left = len(units) - len(committed) - len(bad)
         eta = left / rate if rate > 0 else float("inf")
         lines.append(
             f"rate {rate * 60:.1f} units/min; ETA {eta / 60:.1f} min (last commit {time.time() - times[-1]:.0f} s ago)"
         )
     for u in sorted(bad):
-        lines.append(f"  failed {u}: {failed[u]['reason']}")
+        lines.append(f"  failed: {failed[u]['reason']}")  # the reason names unit, episode, file
     for u in sorted(live):
         info = claimed[u]
         lines.append(f"  claimed {u}: {info['host']} pid {info['pid']}, renewed {info['age_s']:.0f} s ago")

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import socket
 import time
 import uuid
 from pathlib import Path
@@ -348,18 +349,18 @@ class UnitWriter:
         once, check the lease, rename every temp folder into place, write the done marker.
         Returns the marker (its "timings" get write_s / sync_s). Raises LeaseLost."""
         unit, specs = self.unit, self.store.layout.features
-        streamed = {n for n in self._arrays if specs[n].large}
-        given = set(arrays)
-        if given & streamed or (given | streamed) != set(specs):
-            raise ValueError(
-                f"unit {unit.id}: features {sorted(given | streamed)} do not match the store's {sorted(specs)}"
-            )
-        for name, data in arrays.items():
-            self._check(name, data, unit.num_samples)
-        gaps = [n for n in streamed if not self._covered[n].all()]
-        if gaps:
-            raise ValueError(f"unit {unit.id}: samples of {sorted(gaps)} were never written")
         try:
+            streamed = {n for n in self._arrays if specs[n].large}
+            given = set(arrays)
+            if given & streamed or (given | streamed) != set(specs):
+                raise ValueError(
+                    f"unit {unit.id}: features {sorted(given | streamed)} do not match the store's {sorted(specs)}"
+                )
+            for name, data in arrays.items():
+                self._check(name, data, unit.num_samples)
+            gaps = [n for n in streamed if not self._covered[n].all()]
+            if gaps:
+                raise ValueError(f"unit {unit.id}: samples of {sorted(gaps)} were never written")
             t0 = time.perf_counter()
             for name, data in arrays.items():
                 self._array(name)[...] = data
@@ -389,6 +390,7 @@ class UnitWriter:
             "task_index": [int(i) for i in arrays["task_index"]],
             "bytes": int(sum(self._covered[n].size * specs[n].bytes_per_sample for n in specs)),
             "committed_at": time.time(),
+            "worker": {"host": socket.gethostname(), "pid": os.getpid()},
             "fingerprint": self.store.fingerprint,
         } | extra
         self.store.ledger.mark_done(unit.id, marker)

@@ -12,6 +12,7 @@ made with other settings is refused unless --overwrite. Layout: docs/cache_forma
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import typer
@@ -68,7 +69,9 @@ def command(
     device: str = typer.Option("cpu", "--device", help="Device for the encoders (cpu, cuda, cuda:1)."),
     batch_size: int = typer.Option(16, "--batch-size", help="Windows per encoder forward."),
     threads: int | None = typer.Option(
-        None, "--threads", help="Torch threads per worker (default: cores / workers)."
+        None,
+        "--threads",
+        help="Torch threads per worker (default 1: fastest and steadiest measured on a shared 2-core machine; keep workers x threads <= cores).",
     ),
     samples_per_s: float = typer.Option(
         100.0, "--samples-per-s", help="Trainer speed for the dry-run bandwidth estimate."
@@ -126,7 +129,10 @@ def run(
     if dry_run:
         return plan_text(plan.layout, plan.units, samples_per_s), 0
     store = ex.prepare_store(job, plan, overwrite=overwrite)
+    if not ex.pending_units(store):  # loads no model, decodes nothing
+        return already_complete(store), 0
     write_json_atomic(Path(job.out) / "extract.json", job.model_dump(mode="json"))
+    start = time.perf_counter()
     if scheduler is not None:
         results = ex.run_dask(job, store, scheduler, progress)
     elif workers > 1:
@@ -135,4 +141,16 @@ def run(
         results = ex.run_local(job, store, progress)
     store.rebuild_manifest()
     store.sweep_litter()
-    return ex.summarize(store, results)
+    return ex.summarize(store, results, time.perf_counter() - start)
+
+
+def already_complete(store) -> str:
+    """The message of a re-run on a complete store (the manifest is rebuilt if a killed run
+    left it behind the markers)."""
+    units = store.units()
+    if store.manifest().num_rows != sum(u.num_samples for u in units):
+        store.rebuild_manifest()
+    return (
+        f"{store.path}: {len(units)} of {len(units)} units already committed with these settings; "
+        f"nothing to do (details: pvi-pipeline status {store.path})"
+    )
