@@ -45,6 +45,9 @@ def test_online_features_equal_cached_features(recorded, cache_name):
     store = CacheStore.open(cache_path)
     encoders = [_load_encoder_from_spec(store.encoders[name], "cpu") for name in ("vjepa2", "dinov2")]
     vlm = _load_vlm_from_spec(store.vlm, "cpu")
+    for loaded in [*encoders, vlm]:  # the store recorded the identities of these very weights
+        recorded = store.vlm if loaded is vlm else store.encoders[loaded.spec.name]
+        assert len(recorded["identity"]) == 64 and recorded["identity"] == loaded.spec.identity
     window = WindowSpec.from_dict(store.window)
     manifest = store.manifest().to_pylist()
     unit = manifest[0]["unit"]
@@ -97,3 +100,41 @@ def test_frame_history_gives_the_extract_window():
     clip = history.clip(idx)  # [V, T, H, W, 3]
     assert clip.shape == (2, 4, 2, 2, 3) and list(clip[0, :, 0, 0, 0]) == list(idx)
     assert history.views == ["cam_high", "cam_left_wrist"]
+
+
+def test_eval_refuses_encoder_weights_other_than_the_recorded(tmp_path, recorded):
+    """A recorded spec whose weights have changed on disk since: loading it for eval fails,
+    naming the encoder, both identities and where each came from."""
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+
+    from pvi_pipeline.cache import CacheStore
+    from pvi_pipeline.encoders import checkpoint_spec
+    from pvi_pipeline.encoders.presets import tiny_preset_dir
+    from pvi_pipeline.errors import UserError
+
+    folder = tmp_path / "dino"
+    shutil.copytree(tiny_preset_dir("dinov2-tiny"), folder)
+    spec = checkpoint_spec(str(folder)).to_dict()
+    assert _load_encoder_from_spec(spec, "cpu", "run R").spec.identity == spec["identity"]  # same: fine
+    weights = folder / "model.safetensors"
+    tensors = load_file(weights)
+    key = sorted(tensors)[-1]
+    tensors[key] = tensors[key] + 1.0
+    save_file(tensors, weights, metadata={"format": "pt"})
+    with pytest.raises(UserError) as err:
+        _load_encoder_from_spec(spec, "cpu", "run R (R/config.json)")
+    message = str(err.value)
+    assert "encoder dinov2" in message and spec["identity"] in message and str(folder.resolve()) in message
+    assert "run R (R/config.json)" in message
+    new_identity = checkpoint_spec(str(folder)).identity
+    assert new_identity != spec["identity"] and new_identity in message
+
+    # The VLM of a cache with a recorded identity other than its preset's weights.
+    vlm_spec = dict(CacheStore.open(recorded[1]["b1"]).vlm, identity="0" * 64)
+    with pytest.raises(UserError, match="encoder vlm: .* but the cache records 0000"):
+        _load_vlm_from_spec(vlm_spec, "cpu")
+    # A recorded spec that names no weights at all (no preset, no folder) is a clear error too.
+    with pytest.raises(UserError, match="no preset name and no checkpoint folder"):
+        _load_encoder_from_spec({k: v for k, v in spec.items() if k != "checkpoint"}, "cpu", "cache C")

@@ -223,3 +223,81 @@ def test_dry_run_shows_paper_sizes(dataset):
     text, failed = run(job, dry_run=True)
     assert "19.5 MB" in text and "bfloat16" in text and "[6912, 1408]" in text
     assert not Path("/nonexistent/never.zarr").exists()
+
+
+def test_store_records_the_loaded_encoders_identities(reference, dataset):
+    from pvi_pipeline.encoders import load_encoder, load_vlm
+
+    store = CacheStore.open(reference[0])
+    recorded = store.encoders["vjepa2"]["identity"]
+    assert len(recorded) == 64 and recorded == load_encoder("vjepa2-tiny").spec.identity
+    with_vlm = make_plan(
+        _job([dataset], "/nonexistent/x.zarr", encoders=["vjepa2-tiny", "dinov2-tiny"], vlm="vlm-tiny")
+    )
+    assert with_vlm.unidentified == []
+    assert with_vlm.layout.encoders["dinov2"]["identity"] == load_encoder("dinov2-tiny").spec.identity
+    vlm_identity = with_vlm.layout.vlm["identity"]
+    assert len(vlm_identity) == 64 and vlm_identity == load_vlm("vlm-tiny").spec.identity
+
+
+def _edit_one_tensor(folder: Path) -> None:
+    from safetensors.torch import load_file, save_file
+
+    weights = folder / "model.safetensors"
+    tensors = load_file(weights)
+    key = sorted(tensors)[0]
+    tensors[key] = tensors[key].clone()
+    tensors[key].view(-1)[0] += 1.0
+    save_file(tensors, weights, metadata={"format": "pt"})
+
+
+def test_other_weights_get_another_fingerprint_and_are_refused(tmp_path, dataset):
+    import shutil
+
+    from pvi_pipeline.encoders.presets import tiny_preset_dir
+
+    original, edited = tmp_path / "original", tmp_path / "edited"
+    shutil.copytree(tiny_preset_dir("vjepa2-tiny"), original)
+    shutil.copytree(original, edited)
+    _edit_one_tensor(edited)
+    out = tmp_path / "w.zarr"
+    job_a, job_b = (
+        _job([dataset], out, encoders=[str(original)]),
+        _job([dataset], out, encoders=[str(edited)]),
+    )
+    plan_a, plan_b = make_plan(job_a), make_plan(job_b)
+    assert plan_a.layout.fingerprint() != plan_b.layout.fingerprint()  # only the weights differ
+    store = prepare_store(job_a, plan_a)
+    with pytest.raises(UserError, match="other settings"):
+        run(job_b, progress=False)
+    assert CacheStore.open(out).fingerprint == store.fingerprint
+    replaced = prepare_store(job_b, plan_b, overwrite=True)
+    assert replaced.fingerprint == plan_b.layout.fingerprint()
+
+
+def test_worker_refuses_weights_that_changed_after_planning(tmp_path, dataset):
+    import shutil
+
+    from pvi_pipeline.encoders.presets import tiny_preset_dir
+
+    folder = tmp_path / "enc"
+    shutil.copytree(tiny_preset_dir("vjepa2-tiny"), folder)
+    job = _job([dataset], tmp_path / "c.zarr", encoders=[str(folder)])
+    store = prepare_store(job, make_plan(job))
+    _edit_one_tensor(folder)  # e.g. another machine's copy of the checkpoint
+    with pytest.raises(UserError, match="encoder vjepa2 loaded from .* planned with"):
+        Extractor(job, store)
+
+
+def test_missing_weights_refused_for_a_real_run(tmp_path, dataset, monkeypatch):
+    monkeypatch.delenv("PVI_CHECKPOINT_DIR", raising=False)
+    job = _job([dataset], tmp_path / "real.zarr", encoders=["vjepa2-vitg-384"])
+    plan = make_plan(job)  # a dry run still gets its sizes
+    assert (
+        plan.layout.encoders["vjepa2"]["identity"] == "" and "vjepa2-vitg-fpc64-384" in plan.unidentified[0]
+    )
+    with pytest.raises(UserError, match="weights must be found.*no checkpoint folder"):
+        run(job, progress=False)
+    assert not (tmp_path / "real.zarr").exists()
+    with pytest.raises(UserError, match="no checkpoint folder"):
+        make_plan(job, identities=True)

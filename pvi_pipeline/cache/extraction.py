@@ -1,7 +1,7 @@
 """The extraction job: plan the store, then run work units locally, in N processes or on Dask.
 
     job = ExtractJob(datasets=["demos/"], out="cache.zarr", encoders=["vjepa2-tiny"], vlm="vlm-tiny")
-    plan = make_plan(job)                      # units, layout, sizes (no weights read)
+    plan = make_plan(job)                      # units, layout, sizes, weights identities (no model built)
     store = prepare_store(job, plan)           # coordinator: create once (or reopen)
     results = run_local(job, store)            # or run_workers(job, store, 4) / run_dask(job, store, addr)
 
@@ -64,6 +64,9 @@ class Plan:
     layout: CacheLayout
     units: list[UnitSpec]
     infos: list[Any]  # data.lerobot.DatasetInfo per dataset
+    # Why an encoder's weights could not be identified (its spec then has identity ""); a plan
+    # with any is fine for --dry-run and refused by `prepare_store`.
+    unidentified: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -95,26 +98,48 @@ def _checkpoint_for(job: ExtractJob, name: str) -> str | None:
     return str(sub if sub.is_dir() else job.checkpoint_dir)
 
 
-def encoder_specs(job: ExtractJob) -> tuple[list[Any], Any | None]:
-    """Specs of the job's encoders and VLM from their configs alone (no weights read)."""
-    from pvi_pipeline.encoders import spec_from_preset
+def encoder_specs(job: ExtractJob, identities: bool | None = None) -> tuple[list[Any], Any | None, list[str]]:
+    """(encoder specs, VLM spec or None, reasons some weights could not be identified).
 
-    specs = [
-        spec_from_preset(n, dtype=_dtype_for(job, n), pool=job.pool, last_tubelet_only=job.last_tubelet_only)
-        for n in job.encoders
-    ]
-    vlm = spec_from_preset(job.vlm, dtype=_dtype_for(job, job.vlm)) if job.vlm else None
-    return specs, vlm
+    identities True: full specs with the weights identity (`checkpoint_spec`: tiny presets are
+    written to disk, weights files hashed, no model built); a missing checkpoint raises.
+    False: from the configs alone (identity "", no weights needed). None: full where the weights
+    are found, else config-only with the reason returned (what --dry-run needs).
+    """
+    from pvi_pipeline.encoders import checkpoint_spec, spec_from_preset
+
+    reasons: list[str] = []
+
+    def spec(name: str, **options: Any) -> Any:
+        dtype = _dtype_for(job, name)
+        if identities is False:
+            return spec_from_preset(name, dtype=dtype, **options)
+        try:
+            return checkpoint_spec(name, checkpoint=_checkpoint_for(job, name), dtype=dtype, **options)
+        except UserError as err:
+            if identities:
+                raise
+            reasons.append(str(err))
+            return spec_from_preset(name, dtype=dtype, **options)
+
+    specs = [spec(n, pool=job.pool, last_tubelet_only=job.last_tubelet_only) for n in job.encoders]
+    vlm = spec(job.vlm) if job.vlm else None
+    return specs, vlm, reasons
 
 
 def _spec_dict(spec: Any) -> dict[str, Any]:
-    d = spec.to_dict()
-    d.pop("checkpoint", None)  # where the weights live is not what they compute
-    return d
+    # `checkpoint` (where the weights were found) is kept so eval can load them again, but the
+    # fingerprint leaves it out: where the weights live is not what they compute.
+    return spec.to_dict()
 
 
-def make_plan(job: ExtractJob, num_views: int | None = None) -> Plan:
-    """Units (one per episode per dataset), layout and feature shapes; reads no weights."""
+def make_plan(job: ExtractJob, num_views: int | None = None, identities: bool | None = None) -> Plan:
+    """Units (one per episode per dataset), layout and feature shapes; builds no model.
+
+    The layout records each encoder's full spec, its weights identity included, so the store's
+    fingerprint changes with the weights. identities: see `encoder_specs` (None: identify what can
+    be found, list the rest in `Plan.unidentified`; False: configs only, for a dry run).
+    """
     from pvi_pipeline.data.lerobot import open_dataset
     from pvi_pipeline.data.windows import WindowSpec
 
@@ -128,7 +153,7 @@ def make_plan(job: ExtractJob, num_views: int | None = None) -> Plan:
         )
     v = num_views or views.pop()
     window = WindowSpec(num_frames=job.frames, sample_fps=job.sample_fps, action_horizon=job.action_horizon)
-    enc_specs, vlm_spec = encoder_specs(job)
+    enc_specs, vlm_spec, unidentified = encoder_specs(job, identities)
     names = [s.name for s in enc_specs]
     if len(set(names)) != len(names):
         raise UserError(f"extract: two --encoder give the same feature name {names}")
@@ -184,7 +209,7 @@ def make_plan(job: ExtractJob, num_views: int | None = None) -> Plan:
         compress=job.compress,
         features=features,
     )
-    return Plan(layout, units, infos)
+    return Plan(layout, units, infos, unidentified)
 
 
 def dataset_stats(infos: list[Any]) -> dict[str, dict[str, list[float]]]:
@@ -226,6 +251,10 @@ def dataset_stats(infos: list[Any]) -> dict[str, dict[str, list[float]]]:
 
 def prepare_store(job: ExtractJob, plan: Plan, overwrite: bool = False) -> CacheStore:
     """Coordinator: create the store's structure once (or reopen it; other settings refused)."""
+    if plan.unidentified:
+        raise UserError(
+            "extract: the encoder weights must be found to make a store: " + "; ".join(plan.unidentified)
+        )
     path = Path(job.out)
     if path.exists() and (path / "zarr.json").exists() and not overwrite:
         store = CacheStore.open(path, lease_timeout_s=job.lease_timeout_s)
@@ -272,6 +301,17 @@ class Extractor:
             if job.vlm
             else None
         )
+        loaded = [(enc.name, enc.spec, store.encoders.get(enc.name, {})) for enc in self.encoders]
+        if self.vlm is not None:
+            loaded.append(("vlm", self.vlm.spec, store.vlm))
+        for name, spec, recorded in loaded:
+            # A worker on another machine (or after the checkpoint changed) must not mix weights.
+            if recorded.get("identity") and spec.identity != recorded["identity"]:
+                raise UserError(
+                    f"{store.path}: encoder {name} loaded from {spec.checkpoint} has identity "
+                    f"{spec.identity}; the store was planned with {recorded['identity']} "
+                    f"(recorded in {store.path / 'zarr.json'}); use the same weights"
+                )
         for enc in self.encoders:
             want = store.layout.features[enc.name]
             got = [enc.width, str(enc.out_dtype).removeprefix("torch.")]

@@ -6,11 +6,12 @@ tokens = enc.encode(frames)                       # uint8 [B, V, T, H, W, 3] -> 
 vlm = load_vlm("vlm-tiny")
 emb, mask = vlm.encode(images, instructions)      # [B, V, H, W, 3] -> [B, S, D], [B, S]
 spec = spec_from_preset("vjepa2-vitg-384")        # sizes from the config alone, no weights
+spec = checkpoint_spec("vjepa2-tiny")             # + identity (weights hashed), no model built
 """
 
 from pvi_pipeline.encoders.base import ENCODER_CLASSES, FrozenEncoder
 from pvi_pipeline.encoders.presets import list_presets
-from pvi_pipeline.encoders.registry import load_encoder, spec_from_preset
+from pvi_pipeline.encoders.registry import checkpoint_spec, load_encoder, spec_from_preset
 from pvi_pipeline.encoders.spec import EncoderSpec, Preprocessing
 from pvi_pipeline.encoders.vlm import VLMEncoder, VLMSpec, load_vlm
 
@@ -21,6 +22,7 @@ __all__ = [
     "Preprocessing",
     "VLMEncoder",
     "VLMSpec",
+    "checkpoint_spec",
     "list_presets",
     "load_encoder",
     "load_vlm",

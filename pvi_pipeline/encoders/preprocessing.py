@@ -42,7 +42,8 @@ def preprocess(frames: torch.Tensor, p: Preprocessing) -> torch.Tensor:
     """uint8 [N, H, W, 3] -> float32 [N, 3, crop, crop], normalized.
 
     resize (short side to `p.short_side`, or the whole frame to a square) -> center crop ->
-    float [0, 1] -> (x - mean) / std, one resize call for all N images.
+    float [0, 1] -> (x - mean) / std, one resize call for all N images. The normalization is
+    computed as x * (1 / (255 std)) - mean / std (within 1e-6 of the two-step form).
 
     With `p.resize_dtype == "uint8"` the resize runs on the uint8 frames, as transformers' video
     processors (torchvision) do: on CPU torch's native uint8 antialiased kernel (about 10x faster
@@ -61,10 +62,14 @@ def preprocess(frames: torch.Tensor, p: Preprocessing) -> torch.Tensor:
         else:
             x = F.interpolate(x.float(), **kwargs)
     top, left = center_crop_box(size[0], size[1], p.crop)
-    x = x[:, :, top : top + p.crop, left : left + p.crop].float() / 255.0  # [N, 3, crop, crop] in [0, 1]
-    mean = torch.tensor(p.mean, device=x.device).view(1, 3, 1, 1)
-    std = torch.tensor(p.std, device=x.device).view(1, 3, 1, 1)
-    return ((x - mean) / std).contiguous()
+    # Made contiguous while still uint8 (4x fewer bytes to reorder than floats), then
+    # (x / 255 - mean) / std as one fused pass: x * 1 / (255 std) - mean / std.
+    x = x[:, :, top : top + p.crop, left : left + p.crop].contiguous()  # [N, 3, crop, crop]
+    mean = torch.tensor(p.mean, dtype=torch.float64).view(1, 3, 1, 1)
+    std = torch.tensor(p.std, dtype=torch.float64).view(1, 3, 1, 1)
+    shift = (-mean / std).to(device=x.device, dtype=torch.float32)
+    scale = (1.0 / (255.0 * std)).to(device=x.device, dtype=torch.float32)
+    return torch.addcmul(shift, x.float(), scale)
 
 
 def pool_patch_grid(tokens: torch.Tensor, grid: int, pool: int) -> torch.Tensor:

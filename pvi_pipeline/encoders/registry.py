@@ -1,4 +1,4 @@
-"""Lookup: preset name or local HF folder -> loaded frozen encoder, or its spec without weights."""
+"""Lookup: preset name or local HF folder -> loaded frozen encoder, or its spec without the model."""
 
 from __future__ import annotations
 
@@ -70,6 +70,58 @@ def _check_matches_preset(config: dict[str, Any], preset_name: str, folder: Path
             )
 
 
+def _resolve(
+    name: str, checkpoint: str | Path | None, pool: int, last_tubelet_only: bool, home: str | Path | None
+) -> tuple[type[FrozenEncoder], Path, str, dict[str, Any]]:
+    """(encoder class, folder, preset name or "", config.json) of a preset or local folder, checked."""
+    if name in VLM_PRESET_NAMES:
+        raise UserError(f"encoder {name!r} is a VLM preset; load it with load_vlm({name!r})")
+    folder, preset_name = resolve_folder(name, checkpoint, home)
+    config = read_config(folder)
+    cls = _encoder_class(config["model_type"], str(folder / "config.json"))
+    cls.check_options(pool, last_tubelet_only)
+    if preset_name:
+        _check_matches_preset(config, preset_name, folder)
+    return cls, folder, preset_name, config
+
+
+def _folder_spec(
+    cls: type[FrozenEncoder],
+    folder: Path,
+    preset_name: str,
+    config: dict[str, Any],
+    *,
+    out_dtype: str,
+    pool: int,
+    last_tubelet_only: bool,
+    num_params: int,
+) -> EncoderSpec:
+    """The full spec of the encoder in `folder`, identity included.
+
+    The one place the identity is computed: `load_encoder` and `checkpoint_spec` both call it,
+    so a spec read without building the model always equals the loaded encoder's.
+    """
+    fields = dict(
+        preset=preset_name,
+        checkpoint=str(folder.resolve()),
+        out_dtype=out_dtype,
+        pool=pool,
+        last_tubelet_only=last_tubelet_only,
+        num_params=num_params,
+    )
+    probe = cls.make_spec(config, identity="", **fields)
+    identity = identity_hash(
+        probe.model_type,
+        config,
+        weights_digest(folder),
+        probe.preprocessing,
+        pool=pool,
+        last_tubelet_only=last_tubelet_only,
+        encoder=cls.name,
+    )
+    return cls.make_spec(config, identity=identity, **fields)
+
+
 def load_encoder(
     name: str,
     *,
@@ -89,38 +141,65 @@ def load_encoder(
     last_tubelet_only: V-JEPA2: keep only the newest tubelet's tokens
     home:       pvi_pipeline cache root for tiny presets (default $PVI_HOME or ~/.cache/pvi_pipeline)
     """
-    if name in VLM_PRESET_NAMES:
-        raise UserError(f"encoder {name!r} is a VLM preset; load it with load_vlm({name!r})")
-    folder, preset_name = resolve_folder(name, checkpoint, home)
-    config = read_config(folder)
-    cls = _encoder_class(config["model_type"], str(folder / "config.json"))
-    cls.check_options(pool, last_tubelet_only)
-    if preset_name:
-        _check_matches_preset(config, preset_name, folder)
+    cls, folder, preset_name, config = _resolve(name, checkpoint, pool, last_tubelet_only, home)
     device = torch.device(device)
     tiny = bool(preset_name) and PRESETS[preset_name].tiny
     dtype = dtype or default_dtype(device, tiny)
     with quiet_transformers():
         model = cls.load_model(folder, dtype).to(device)
-    spec_fields = dict(
-        preset=preset_name,
-        checkpoint=str(folder.resolve()),
+    spec = _folder_spec(
+        cls,
+        folder,
+        preset_name,
+        config,
         out_dtype=str(dtype).removeprefix("torch."),
         pool=pool,
         last_tubelet_only=last_tubelet_only,
         num_params=sum(p.numel() for p in model.parameters()),
     )
-    probe = cls.make_spec(config, identity="", **spec_fields)
-    identity = identity_hash(
-        probe.model_type,
+    return cls(model, spec)
+
+
+def checkpoint_spec(
+    name: str,
+    *,
+    checkpoint: str | Path | None = None,
+    dtype: str | None = None,
+    pool: int = 1,
+    last_tubelet_only: bool = False,
+    home: str | Path | None = None,
+) -> Any:
+    """The full spec of a preset or local folder, identity included, without building the model.
+
+    Finds the weights as `load_encoder` / `load_vlm` do (a tiny preset is written to disk first,
+    a paper preset needs `checkpoint=` or $PVI_CHECKPOINT_DIR, else a UserError says where to put
+    it), reads the configs and hashes the weights files. Equals `load_encoder(...).spec` for the
+    same arguments (dtype given as its name; default as `spec_from_preset`). VLM presets and VLM
+    folders return a `VLMSpec` equal to `load_vlm(...).spec`.
+    """
+    if name in VLM_PRESET_NAMES or _is_vlm_folder(name):
+        from pvi_pipeline.encoders.vlm import vlm_checkpoint_spec
+
+        return vlm_checkpoint_spec(name, checkpoint=checkpoint, dtype=dtype, home=home)
+    cls, folder, preset_name, config = _resolve(name, checkpoint, pool, last_tubelet_only, home)
+    tiny = bool(preset_name) and PRESETS[preset_name].tiny
+    meta = cls.build_meta_model(config)
+    return _folder_spec(
+        cls,
+        folder,
+        preset_name,
         config,
-        weights_digest(folder),
-        probe.preprocessing,
+        out_dtype=dtype or ("float32" if tiny else "bfloat16"),
         pool=pool,
         last_tubelet_only=last_tubelet_only,
-        encoder=cls.name,
+        num_params=sum(p.numel() for p in meta.parameters()),
     )
-    return cls(model, cls.make_spec(config, identity=identity, **spec_fields))
+
+
+def _is_vlm_folder(name: str) -> bool:
+    from pvi_pipeline.encoders.vlm import MODEL_TYPE
+
+    return Path(name).is_dir() and read_config(Path(name))["model_type"] == MODEL_TYPE
 
 
 def spec_from_preset(
@@ -133,7 +212,7 @@ def spec_from_preset(
     """The spec of a preset or local folder from its config alone: no weights are read.
 
     Parameter counts come from the model built on the meta device. `identity` is "" (the weights
-    are unknown). dtype: output dtype name; default "float32" for tiny presets, "bfloat16" for
+    are unknown; `checkpoint_spec` gives the spec with the identity). dtype: output dtype name; default "float32" for tiny presets, "bfloat16" for
     the paper presets (their GPU setting). VLM presets return a `VLMSpec`.
     """
     if name in VLM_PRESET_NAMES:
@@ -166,4 +245,11 @@ def spec_from_preset(
     )
 
 
-__all__ = ["EncoderSpec", "load_encoder", "spec_from_preset", "list_presets", "resolve_folder"]
+__all__ = [
+    "EncoderSpec",
+    "checkpoint_spec",
+    "list_presets",
+    "load_encoder",
+    "resolve_folder",
+    "spec_from_preset",
+]

@@ -2,11 +2,13 @@
 
 A spec names the model, the checkpoint identity, the preprocessing, which frames of a window the
 encoder reads and how many tokens of which width it returns. It is what the cache fingerprint and
-the extract dry-run read, so it must be computable without weights (see `spec_from_preset`).
+the extract dry-run read: `spec_from_preset` computes it from the config alone (identity ""),
+`checkpoint_spec` adds the identity by hashing the weights files, without building the model.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 from dataclasses import asdict, dataclass, field
@@ -135,6 +137,14 @@ def canonical_config(config: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in sorted(config.items()) if k not in _VOLATILE_CONFIG_KEYS}
 
 
+@functools.lru_cache(maxsize=256)
+def _file_sha256(path: str, size: int, mtime_ns: int) -> bytes:
+    """sha256 of one file, memoized per (path, size, mtime): the extract coordinator and the
+    worker in the same process hash a multi-GB checkpoint once, and a rewritten file is hashed again."""
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").digest()
+
+
 def weights_digest(folder: str | Path) -> str:
     """sha256 over the bytes of every weights file in `folder` (recursively, sorted by path)."""
     folder = Path(folder)
@@ -142,8 +152,8 @@ def weights_digest(folder: str | Path) -> str:
     files = sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix in WEIGHT_SUFFIXES)
     for path in files:
         h.update(str(path.relative_to(folder)).encode())
-        with open(path, "rb") as f:
-            h.update(hashlib.file_digest(f, "sha256").digest())
+        st = path.stat()
+        h.update(_file_sha256(str(path.resolve()), st.st_size, st.st_mtime_ns))
     return h.hexdigest()
 
 

@@ -365,6 +365,8 @@ def _sub_configs(config: dict[str, Any], select_layer: int | None = None):
     language_kwargs = {k: v for k, v in config["language"].items() if k != "model_type"}
     if select_layer is not None:
         language_kwargs["num_hidden_layers"] = select_layer
+        if language_kwargs.get("layer_types"):  # saved configs list one type per layer
+            language_kwargs["layer_types"] = language_kwargs["layer_types"][:select_layer]
     return vision, Qwen3Config(**language_kwargs)
 
 
@@ -426,6 +428,33 @@ def resolve_vlm_folder(name: str, checkpoint: str | Path | None, home: str | Pat
     raise UserError(f"VLM {name!r}: not a preset ({', '.join(VLM_PRESETS)}) and not a local folder")
 
 
+def _folder_spec(
+    folder: Path, preset: str, config: dict[str, Any], *, out_dtype: str, num_params: int
+) -> VLMSpec:
+    """The full spec of the VLM in `folder`, identity included (`config` from `_folder_config`).
+
+    The one place the VLM identity is computed: `load_vlm` and `vlm_checkpoint_spec` both call
+    it, so a spec read without building the model always equals the loaded VLM's.
+    """
+    config["language"]["num_hidden_layers"] = int(config["select_layer"])  # the layers that run
+    tokenizer_bytes = (folder / "tokenizer" / "tokenizer.json").read_bytes()
+    identity = identity_hash(
+        MODEL_TYPE,
+        config,
+        weights_digest(folder),
+        _preprocessing(config),
+        tokenizer_sha256=hashlib.sha256(tokenizer_bytes).hexdigest(),
+    )
+    return _make_spec(
+        config,
+        preset=preset,
+        checkpoint=str(folder.resolve()),
+        identity=identity,
+        out_dtype=out_dtype,
+        num_params=num_params,
+    )
+
+
 def load_vlm(
     name: str,
     *,
@@ -470,50 +499,61 @@ def load_vlm(
     backbone = EagleBackbone(vision, language, img_context_id)
     backbone.mlp1.load_state_dict(load_file(folder / "mlp1.safetensors"))
     backbone = backbone.to(device=device, dtype=dtype)
-    config["language"]["num_hidden_layers"] = select_layer
-    prep = _preprocessing(config)
-    tokenizer_bytes = (folder / "tokenizer" / "tokenizer.json").read_bytes()
-    identity = identity_hash(
-        MODEL_TYPE,
+    spec = _folder_spec(
+        folder,
+        preset,
         config,
-        weights_digest(folder),
-        prep,
-        tokenizer_sha256=hashlib.sha256(tokenizer_bytes).hexdigest(),
-    )
-    spec = _make_spec(
-        config,
-        preset=preset,
-        checkpoint=str(folder.resolve()),
-        identity=identity,
         out_dtype=str(dtype).removeprefix("torch."),
         num_params=sum(p.numel() for p in backbone.parameters()),
     )
     return VLMEncoder(backbone, tokenizer, spec)
 
 
-def vlm_spec_from_preset(name: str, dtype: str | None = None) -> VLMSpec:
-    """VLM spec from the config alone (meta device parameter count, identity "")."""
+def _meta_num_params(config: dict[str, Any]) -> int:
+    """Parameters of the backbone that runs (select_layer decoder layers), built on the meta device."""
     from transformers import Qwen3Model, SiglipVisionModel
 
+    vision_cfg, language_cfg = _sub_configs(config, int(config["select_layer"]))
+    with torch.device("meta"):
+        meta = EagleBackbone(SiglipVisionModel(vision_cfg), Qwen3Model(language_cfg), img_context_id=0)
+    return sum(p.numel() for p in meta.parameters())
+
+
+def vlm_spec_from_preset(name: str, dtype: str | None = None) -> VLMSpec:
+    """VLM spec from the config alone (meta device parameter count, identity "")."""
     if name in VLM_PRESETS:
         config, tiny = json.loads(json.dumps(VLM_PRESETS[name][0])), VLM_PRESETS[name][1]
         if tiny:
             config["language"]["vocab_size"] = len(build_word_tokenizer(config["num_views"]))
     else:
         config, tiny = _folder_config(Path(name)), False
-    select_layer = int(config["select_layer"])
-    vision_cfg, language_cfg = _sub_configs(config, select_layer)
-    with torch.device("meta"):
-        meta = EagleBackbone(SiglipVisionModel(vision_cfg), Qwen3Model(language_cfg), img_context_id=0)
-    config["language"]["num_hidden_layers"] = select_layer
+    num_params = _meta_num_params(config)
+    config["language"]["num_hidden_layers"] = int(config["select_layer"])
     return _make_spec(
         config,
         preset=name if name in VLM_PRESETS else "",
         checkpoint="",
         identity="",
         out_dtype=dtype or ("float32" if tiny else "bfloat16"),
-        num_params=sum(p.numel() for p in meta.parameters()),
+        num_params=num_params,
     )
+
+
+def vlm_checkpoint_spec(
+    name: str,
+    *,
+    checkpoint: str | Path | None = None,
+    dtype: str | None = None,
+    home: str | Path | None = None,
+) -> VLMSpec:
+    """The full VLM spec, identity included, without building the model: equals
+    `load_vlm(name, checkpoint=..., home=...).spec` (dtype by name; default as `vlm_spec_from_preset`).
+    vlm-tiny is written to disk first, as `load_vlm` would."""
+    folder, preset = resolve_vlm_folder(name, checkpoint, home)
+    config = _folder_config(folder)
+    num_params = _meta_num_params(config)
+    out_dtype = dtype or ("float32" if preset == "vlm-tiny" else "bfloat16")
+    return _folder_spec(folder, preset, config, out_dtype=out_dtype, num_params=num_params)
 
 
 def convert_groot_backbone(

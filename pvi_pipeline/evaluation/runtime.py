@@ -83,40 +83,58 @@ def online_features(
     return out
 
 
-def _load_encoder_from_spec(spec: dict, device: str):
-    """The frozen encoder a cache was built with, from its recorded spec; identity checked."""
+def _encoder_source(spec: dict, name: str, recorded_in: str) -> tuple[str, str | None]:
+    """(preset or folder to load, checkpoint folder or None) of a recorded spec."""
+    source = spec.get("preset") or spec.get("checkpoint")
+    if not source:
+        raise UserError(
+            f"encoder {name} recorded in {recorded_in}: no preset name and no checkpoint folder in its spec; "
+            f"eval cannot tell which weights to load"
+        )
+    return source, spec.get("checkpoint") or None
+
+
+def _load_encoder_from_spec(spec: dict, device: str, recorded_in: str = "the cache"):
+    """The frozen encoder a cache was built with, from its recorded spec; identity checked.
+
+    recorded_in: where `spec` was read (named in the error when the loaded weights differ).
+    """
     from pvi_pipeline.encoders import load_encoder
 
+    source, checkpoint = _encoder_source(spec, spec.get("name", "encoder"), recorded_in)
     enc = load_encoder(
-        spec.get("preset") or spec["checkpoint"],
-        checkpoint=spec.get("checkpoint") or None,
+        source,
+        checkpoint=checkpoint,
         device=device,
         dtype=getattr(torch, spec["out_dtype"]),
         pool=int(spec.get("pool", 1)),
         last_tubelet_only=bool(spec.get("last_tubelet_only", False)),
     )
-    _check_identity(spec, enc.spec.identity, enc.name)
+    check_identity(spec, enc.spec, enc.name, recorded_in)
     return enc
 
 
-def _load_vlm_from_spec(spec: dict, device: str):
+def _load_vlm_from_spec(spec: dict, device: str, recorded_in: str = "the cache"):
     from pvi_pipeline.encoders import load_vlm
 
-    vlm = load_vlm(
-        spec.get("preset") or spec["checkpoint"],
-        checkpoint=spec.get("checkpoint") or None,
-        device=device,
-        dtype=getattr(torch, spec["out_dtype"]),
-    )
-    _check_identity(spec, vlm.spec.identity, "vlm")
+    source, checkpoint = _encoder_source(spec, "vlm", recorded_in)
+    vlm = load_vlm(source, checkpoint=checkpoint, device=device, dtype=getattr(torch, spec["out_dtype"]))
+    check_identity(spec, vlm.spec, "vlm", recorded_in)
     return vlm
 
 
-def _check_identity(spec: dict, identity: str, name: str) -> None:
-    if spec.get("identity") and identity != spec["identity"]:
+def check_identity(recorded: dict, loaded, name: str, recorded_in: str) -> None:
+    """UserError when the loaded encoder's weights identity differs from the recorded one.
+
+    recorded: the spec dict of the cache/run (identity "" = unknown, nothing to check)
+    loaded:   the loaded encoder's spec (`EncoderSpec` / `VLMSpec`), with `.identity`, `.checkpoint`
+    """
+    want = recorded.get("identity") or ""
+    if want and loaded.identity != want:
         raise UserError(
-            f"encoder {name} ({spec.get('preset') or spec.get('checkpoint')}): weights identity {identity} differs "
-            f"from the {spec['identity']} the run's cache was built with; eval needs the same frozen encoder"
+            f"encoder {name}: the weights loaded from {loaded.checkpoint} have identity {loaded.identity}, "
+            f"but {recorded_in} records {want} (the encoder the features were cached with); "
+            f"eval needs the same frozen encoder: set $PVI_CHECKPOINT_DIR to the folder holding those weights"
         )
 
 
@@ -152,12 +170,13 @@ class RunPolicy:
     @classmethod
     def from_run(cls, run_dir: str | Path, *, action_steps: int, sample_steps: int = 4, device: str = "cpu"):
         from pvi_pipeline.data.windows import WindowSpec
-        from pvi_pipeline.training.run import load_run
+        from pvi_pipeline.training.run import CONFIG_FILE, load_run
 
         run = load_run(run_dir, device=device)
         aux = list(run.config.get("aux") or run.encoders)
-        encoders = [_load_encoder_from_spec(run.encoders[name], device) for name in aux]
-        vlm = _load_vlm_from_spec(run.vlm, device) if run.vlm else None
+        recorded_in = f"run {run_dir} ({Path(run_dir) / CONFIG_FILE}, from training cache {run.fingerprint})"
+        encoders = [_load_encoder_from_spec(run.encoders[name], device, recorded_in) for name in aux]
+        vlm = _load_vlm_from_spec(run.vlm, device, recorded_in) if run.vlm else None
         return cls(
             run.policy,
             run.stats,

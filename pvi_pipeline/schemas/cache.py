@@ -108,8 +108,15 @@ class CacheLayout(_Strict):
     features: dict[str, FeatureSpec]
 
     def fingerprint(self) -> str:
-        """sha256 (first 16 hex digits) of the canonical JSON of the layout."""
-        blob = json.dumps(self.model_dump(mode="json"), sort_keys=True, default=str).encode()
+        """sha256 (first 16 hex digits) of the canonical JSON of the layout.
+
+        Encoder `checkpoint` folders are left out: the weights are covered by each spec's
+        `identity`, and moving a checkpoint folder must not invalidate a cache.
+        """
+        d = self.model_dump(mode="json")
+        for spec in [*d["encoders"].values(), d["vlm"]]:
+            spec.pop("checkpoint", None)
+        blob = json.dumps(d, sort_keys=True, default=str).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
     @property

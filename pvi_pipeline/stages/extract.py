@@ -125,7 +125,8 @@ def run(
 
     if workers < 1:
         raise UserError(f"--workers must be >= 1, got {workers}")
-    plan = ex.make_plan(job)
+    # A dry run plans from configs alone: it never hashes (possibly multi-GB) weights.
+    plan = ex.make_plan(job, identities=False if dry_run else None)
     if dry_run:
         return plan_text(plan.layout, plan.units, samples_per_s), 0
     store = ex.prepare_store(job, plan, overwrite=overwrite)
