@@ -56,7 +56,8 @@ def test_mismatches_name_the_keys():
 def test_hf_folder_with_config_json(tmp_path):
     sd = _tiny_sd()
     save_file(sd, str(tmp_path / "model.safetensors"))
-    tiny = ActionHeadConfig.preset("tiny")
+    # A GR00T config.json describes N1.5 defaults (dropout 0.2, 0.02 init) at the tiny widths.
+    tiny = ActionHeadConfig.preset("tiny", dropout=0.2, vl_dropout=0.2, embodiment_init_std=0.02)
     config = {
         "action_head_cfg": {
             "hidden_size": 64,

@@ -59,9 +59,12 @@ class FlowMatchingActionHead(nn.Module):
         self.cfg = cfg
         D, n = cfg.input_embedding_dim, cfg.max_num_embodiments
         self.model = DiT(cfg)
-        self.state_encoder = CategorySpecificMLP(n, cfg.max_state_dim, cfg.hidden_size, D)
-        self.action_encoder = MultiEmbodimentActionEncoder(cfg.max_action_dim, D, n)
-        self.action_decoder = CategorySpecificMLP(n, cfg.hidden_size, cfg.hidden_size, cfg.max_action_dim)
+        std = cfg.embodiment_init_std
+        self.state_encoder = CategorySpecificMLP(n, cfg.max_state_dim, cfg.hidden_size, D, std)
+        self.action_encoder = MultiEmbodimentActionEncoder(cfg.max_action_dim, D, n, std)
+        self.action_decoder = CategorySpecificMLP(
+            n, cfg.hidden_size, cfg.hidden_size, cfg.max_action_dim, std
+        )
         self.future_tokens = nn.Embedding(cfg.num_target_vision_tokens, D)
         nn.init.normal_(self.future_tokens.weight, mean=0.0, std=0.02)
         if cfg.add_pos_embed:

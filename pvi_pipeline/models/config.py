@@ -54,6 +54,12 @@ class ActionHeadConfig:
     # N1.5 passes the VL mask to the DiT but ignores it (reference §2.3); False reproduces that.
     use_vl_mask: bool = False
 
+    # Init std of the embodiment-specific W matrices. N1.5 uses 0.02 whatever the width, which
+    # its checkpoint overwrites anyway; trained from scratch at small width it leaves the noisy
+    # action input ~1000x weaker than the attention path, and the head learns to ignore it
+    # (loss stuck at ~1.0, measured). None: N(0, 1/fan_in).
+    embodiment_init_std: float | None = 0.02
+
     # Flow matching (reference §2.5; t = 1 is clean data).
     noise_beta_alpha: float = 1.5
     noise_beta_beta: float = 1.0
@@ -157,8 +163,13 @@ def _checked(values: dict[str, Any]) -> dict[str, Any]:
 
 PRESETS: dict[str, dict[str, Any]] = {
     "groot-n1.5": {},
-    # Same classes at CPU size: 4 blocks, 4 heads x 16, widths 64, 4 future tokens, 1 VL layer.
+    # Same classes at CPU size: 4 blocks, 4 heads x 16, widths 64, 4 future tokens, 1 VL layer;
+    # trained from scratch on CPU, so fan-in init and no dropout (dropout 0.2 measured to cost
+    # 40 % of the step rate and to slow an under-fitting model further).
     "tiny": {
+        "embodiment_init_std": None,
+        "dropout": 0.0,
+        "vl_dropout": 0.0,
         "hidden_size": 64,
         "input_embedding_dim": 64,
         "backbone_embedding_dim": 64,

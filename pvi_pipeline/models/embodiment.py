@@ -14,9 +14,10 @@ from torch import Tensor, nn
 
 
 class CategorySpecificLinear(nn.Module):
-    def __init__(self, num_categories: int, input_dim: int, output_dim: int):
+    def __init__(self, num_categories: int, input_dim: int, output_dim: int, init_std: float | None = 0.02):
         super().__init__()
-        self.W = nn.Parameter(0.02 * torch.randn(num_categories, input_dim, output_dim))
+        std = 1.0 / math.sqrt(input_dim) if init_std is None else init_std  # None: fan-in
+        self.W = nn.Parameter(std * torch.randn(num_categories, input_dim, output_dim))
         self.b = nn.Parameter(torch.zeros(num_categories, output_dim))
 
     def forward(self, x: Tensor, cat_ids: Tensor) -> Tensor:
@@ -27,10 +28,17 @@ class CategorySpecificLinear(nn.Module):
 class CategorySpecificMLP(nn.Module):
     """layer1 -> ReLU -> layer2."""
 
-    def __init__(self, num_categories: int, input_dim: int, hidden_dim: int, output_dim: int):
+    def __init__(
+        self,
+        num_categories: int,
+        input_dim: int,
+        hidden_dim: int,
+        output_dim: int,
+        init_std: float | None = 0.02,
+    ):
         super().__init__()
-        self.layer1 = CategorySpecificLinear(num_categories, input_dim, hidden_dim)
-        self.layer2 = CategorySpecificLinear(num_categories, hidden_dim, output_dim)
+        self.layer1 = CategorySpecificLinear(num_categories, input_dim, hidden_dim, init_std)
+        self.layer2 = CategorySpecificLinear(num_categories, hidden_dim, output_dim, init_std)
 
     def forward(self, x: Tensor, cat_ids: Tensor) -> Tensor:
         return self.layer2(F.relu(self.layer1(x, cat_ids)), cat_ids)
@@ -47,12 +55,14 @@ def sinusoidal_encoding(timesteps: Tensor, dim: int) -> Tensor:
 class MultiEmbodimentActionEncoder(nn.Module):
     """(noisy actions [B, H, A], bucket tau [B]) -> [B, H, D]: W3(swish(W2([W1(a), sin(tau)])))."""
 
-    def __init__(self, action_dim: int, hidden_size: int, num_embodiments: int):
+    def __init__(
+        self, action_dim: int, hidden_size: int, num_embodiments: int, init_std: float | None = 0.02
+    ):
         super().__init__()
         self.hidden_size = hidden_size
-        self.W1 = CategorySpecificLinear(num_embodiments, action_dim, hidden_size)
-        self.W2 = CategorySpecificLinear(num_embodiments, 2 * hidden_size, hidden_size)
-        self.W3 = CategorySpecificLinear(num_embodiments, hidden_size, hidden_size)
+        self.W1 = CategorySpecificLinear(num_embodiments, action_dim, hidden_size, init_std)
+        self.W2 = CategorySpecificLinear(num_embodiments, 2 * hidden_size, hidden_size, init_std)
+        self.W3 = CategorySpecificLinear(num_embodiments, hidden_size, hidden_size, init_std)
 
     def forward(self, actions: Tensor, timesteps: Tensor, cat_ids: Tensor) -> Tensor:
         B, H, _ = actions.shape

@@ -48,6 +48,19 @@ def interpolate(waypoints: list[Waypoint], t: int) -> tuple[np.ndarray, np.ndarr
     raise ValueError(f"waypoints must start at t=0 and increase, got {[w.t for w in waypoints]}")
 
 
+import os
+ROLL_POSTURE_COST = float(os.environ.get("RPC", "1e-3"))
+ROLL_JOINTS = ("forearm_roll", "wrist_rotate")
+
+
+def posture_costs(model):
+    cost = np.full(model.nv, POSTURE_COST)
+    for j in range(model.njnt):
+        if model.joint(j).name.rsplit("/", 1)[-1] in ROLL_JOINTS:
+            cost[model.jnt_dofadr[j]] = ROLL_POSTURE_COST
+    return cost
+
+
 class IKSolver:
     """mink IK on a robot-only copy of the scene (same arm kinematics, no task objects)."""
 
@@ -60,7 +73,7 @@ class IKSolver:
             )
             for arm in ARMS
         }
-        self.posture = mink.PostureTask(self.model, cost=POSTURE_COST)
+        self.posture = mink.PostureTask(self.model, cost=posture_costs(self.model))
         self.limits = [mink.ConfigurationLimit(self.model)]
         self.reset()
 
