@@ -74,6 +74,11 @@ class IKSolver:
             for arm in ARMS
         }
         self.posture = mink.PostureTask(self.model, cost=posture_costs(self.model))
+        lim = float(os.environ.get("RLIM", "0"))
+        if lim > 0:
+            for j in range(self.model.njnt):
+                if self.model.joint(j).name.rsplit("/", 1)[-1] in ROLL_JOINTS:
+                    self.model.jnt_range[j] = (-lim, lim)
         self.limits = [mink.ConfigurationLimit(self.model)]
         self.reset()
 
