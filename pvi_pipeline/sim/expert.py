@@ -5,6 +5,11 @@ a mink FrameTask per TCP site plus a light PostureTask is solved with daqp under
 the action is [q_ik[0:6], g_L, q_ik[8:14], g_R] (reference aloha_scenes.md §4). Because the IK runs
 in the sim that is replayed, replaying the recorded actions from the same reset is bit-exact.
 
+Each arm first turns its TCP to the first waypoint's orientation in place, then moves. At home the
+wrist is nearly straight (wrist_angle -0.3), so forearm_roll and wrist_rotate are almost collinear;
+if the waist yaws while the wrist pitches through straight, the IK compensates the yaw by rolling
+both joints ~pi in opposite directions, with a sign set by round-off (random per episode).
+
     actions, ok = rollout_expert("transfer_cube", seed=0)          # fast screening, no images
     ok = replay(make_env("transfer_cube", render=True), 0, actions) # same episode, rendered
 """
@@ -22,6 +27,8 @@ from pvi_pipeline.sim.tasks.base import Plan, Waypoint
 IK_ITERATIONS = 10
 IK_POSITION_TOL = 1e-4  # m: stop iterating early once both TCPs are this close
 POSTURE_COST = 1e-3
+# rad/step of TCP rotation while turning in place at the start: ~29 steps for the 60 deg pick pitch.
+ORIENT_RATE = 0.04
 
 
 def slerp(q0: np.ndarray, q1: np.ndarray, alpha: float) -> np.ndarray:
@@ -48,17 +55,22 @@ def interpolate(waypoints: list[Waypoint], t: int) -> tuple[np.ndarray, np.ndarr
     raise ValueError(f"waypoints must start at t=0 and increase, got {[w.t for w in waypoints]}")
 
 
-import os
-ROLL_POSTURE_COST = float(os.environ.get("RPC", "1e-3"))
-ROLL_JOINTS = ("forearm_roll", "wrist_rotate")
+def rotation_angle(q0: np.ndarray, q1: np.ndarray) -> float:
+    """Angle (rad) of the rotation between two unit wxyz quaternions."""
+    return 2.0 * float(np.arccos(min(1.0, abs(float(np.dot(q0, q1))))))
 
 
-def posture_costs(model):
-    cost = np.full(model.nv, POSTURE_COST)
-    for j in range(model.njnt):
-        if model.joint(j).name.rsplit("/", 1)[-1] in ROLL_JOINTS:
-            cost[model.jnt_dofadr[j]] = ROLL_POSTURE_COST
-    return cost
+def turn_in_place(waypoints: list[Waypoint]) -> Waypoint | None:
+    """A waypoint that holds the start position and gripper while the TCP turns to the first target
+    orientation, at ORIENT_RATE and within the first 2/3 of the first segment. None: no turn needed."""
+    if len(waypoints) < 2:
+        return None
+    start, first = waypoints[0], waypoints[1]
+    steps = int(np.ceil(rotation_angle(start.quat, first.quat) / ORIENT_RATE))
+    t = start.t + min(steps, (first.t - start.t) * 2 // 3)
+    if steps == 0 or t <= start.t:
+        return None
+    return Waypoint(t, start.xyz.copy(), first.quat.copy(), start.gripper)
 
 
 class IKSolver:
@@ -73,12 +85,7 @@ class IKSolver:
             )
             for arm in ARMS
         }
-        self.posture = mink.PostureTask(self.model, cost=posture_costs(self.model))
-        lim = float(os.environ.get("RLIM", "0"))
-        if lim > 0:
-            for j in range(self.model.njnt):
-                if self.model.joint(j).name.rsplit("/", 1)[-1] in ROLL_JOINTS:
-                    self.model.jnt_range[j] = (-lim, lim)
+        self.posture = mink.PostureTask(self.model, cost=POSTURE_COST)
         self.limits = [mink.ConfigurationLimit(self.model)]
         self.reset()
 
@@ -126,6 +133,9 @@ class ScriptedExpert:
             waypoints = plan.arm(arm)
             if not waypoints or waypoints[0].t != 0:
                 waypoints.insert(0, Waypoint(0, xyz, quat, 0.0))
+            turn = turn_in_place(waypoints)
+            if turn is not None:
+                waypoints.insert(1, turn)
         self.plan = plan
         self._episode = self.env.episode
 

@@ -54,7 +54,7 @@ class TransferCube(Task):
                 wp(67, box + [0, 0, 0.08], pick, OPEN),
                 wp(97, box + [0, 0, 0.015], pick, OPEN),
                 wp(127, box + [0, 0, 0.015], pick, CLOSED),
-                wp(150, MEET + [0.05, 0, 0], pick, CLOSED),
+                wp(157, MEET + [0.05, 0, 0], pick, CLOSED),  # 30 steps: the wrist unrolls from corner grasps
                 wp(165, MEET, pick, CLOSED),
                 wp(232, MEET, pick, OPEN),
                 wp(270, MEET + [0.1, 0, 0], pick, OPEN),
