@@ -15,6 +15,7 @@ import zarr
 
 from pvi_pipeline.schemas.experiment import ExperimentConfig
 from pvi_pipeline.stages.experiment import plan_experiment, run_cli, run_plan
+from pvi_pipeline.stages.quickstart import headline_table
 
 TOY = {
     "name": "toy",
@@ -86,6 +87,8 @@ def test_toy_experiment_end_to_end_and_rerun_changes_nothing(tmp_path: Path):
     ]
     run_plan(plan, cfg, tmp_path)
     _check_artifacts(plan)
+    table = headline_table(plan.report / "report.json")
+    assert "press_button" in table and "none" in table and ("(0/1)" in table or "(1/1)" in table)
     before = _snapshot(plan)
     run_plan(plan, cfg, tmp_path)  # the same command again: everything is already done
     assert _snapshot(plan) == before

@@ -41,7 +41,27 @@ def command(
     rows += [(s.title, s.output) for s in plan.steps[1:]]
     for title, path in rows:
         typer.echo(f"  {title:<28} {path}")
-    summary = plan.report / "summary.md"
-    if summary.exists():
-        typer.echo("\n" + summary.read_text())
+    typer.echo("\n" + headline_table(plan.report / "report.json"))
     typer.echo(f"full report: {plan.report / 'report.md'}")
+
+
+def headline_table(report_json: Path) -> str:
+    """Closed-loop success per task and run (Wilson 95 % interval) from the report's JSON."""
+    import json
+
+    runs = json.loads(report_json.read_text())
+    tasks = list(next(iter(runs.values()))["tasks"])
+    width = max(len(t) for t in [*tasks, "average"]) + 2
+    lines = [
+        "success % [95 % interval] (successes/rollouts)",
+        "".ljust(width) + "".join(f"{r:<24}" for r in runs),
+    ]
+    for task in tasks:
+        cells = []
+        for run in runs.values():
+            t = run["tasks"][task]
+            lo, hi = t["ci95"]
+            cells.append(f"{t['pc_success']:.0f} [{lo:.0f}-{hi:.0f}] ({t['successes']}/{t['n']})".ljust(24))
+        lines.append(task.ljust(width) + "".join(cells))
+    lines.append("average".ljust(width) + "".join(f"{run['average']:.1f}".ljust(24) for run in runs.values()))
+    return "\n".join(lines)
