@@ -53,7 +53,10 @@ def command(
         False, "--overwrite", help="Delete a store made with other settings and start again."
     ),
     dry_run: bool = typer.Option(
-        False, "--dry-run", help="Print units, samples, bytes and read bandwidth; write nothing."
+        False,
+        "--dry-run",
+        help="Print units, samples, bytes and read bandwidth; write nothing. Sizes follow --device: "
+        "the paper presets store bf16 on cuda (add --device cuda to plan a GPU run from a CPU node).",
     ),
     compress: bool = typer.Option(
         False,
