@@ -64,7 +64,10 @@ def _check_artifacts(plan) -> None:
         elif step.argv[0] == "eval":
             info = json.loads((out / "eval_info.json").read_text())
             assert "pc_success" in info["overall"]
-            assert pq.read_table(out / "rollouts.parquet").num_rows == 1
+            argv = step.argv
+            tasks = argv[argv.index("--task") + 1].split(",")
+            episodes = int(argv[argv.index("--episodes") + 1])
+            assert pq.read_table(out / "rollouts.parquet").num_rows == episodes * len(tasks)
             assert list((out / "videos").glob("*/*.mp4"))
         elif step.argv[0] == "report":
             text = (out / "report.md").read_text()
