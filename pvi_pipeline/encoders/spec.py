@@ -53,8 +53,24 @@ class Preprocessing:
         return d
 
 
+class SpecDict:
+    """JSON round trip shared by the encoder and VLM specs (dataclasses with a `preprocessing`)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)  # type: ignore[call-overload]
+        d["preprocessing"] = self.preprocessing.to_dict()  # type: ignore[attr-defined]
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]):
+        d = dict(d)
+        p = dict(d.pop("preprocessing"))
+        p["mean"], p["std"] = tuple(p["mean"]), tuple(p["std"])
+        return cls(preprocessing=Preprocessing(**p), **d)
+
+
 @dataclass(frozen=True)
-class EncoderSpec:
+class EncoderSpec(SpecDict):
     """Everything about a frozen encoder that later stages need, without its weights.
 
     name:           feature name in the cache ("vjepa2", "dinov2", "vlm")
@@ -111,18 +127,6 @@ class EncoderSpec:
 
     def bytes_per_sample(self, num_frames: int, num_views: int) -> int:
         return self.tokens(num_frames, num_views) * self.width * DTYPE_BYTES[self.out_dtype]
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["preprocessing"] = self.preprocessing.to_dict()
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> EncoderSpec:
-        d = dict(d)
-        p = dict(d.pop("preprocessing"))
-        p["mean"], p["std"] = tuple(p["mean"]), tuple(p["std"])
-        return cls(preprocessing=Preprocessing(**p), **d)
 
 
 # ---- identity hashing -----------------------------------------------------------------------------

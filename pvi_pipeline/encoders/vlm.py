@@ -33,7 +33,7 @@ from __future__ import annotations
 import hashlib
 import json
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +48,7 @@ from pvi_pipeline.encoders.presets import (
     read_config,
     seeded,
 )
-from pvi_pipeline.encoders.spec import Preprocessing, identity_hash, weights_digest
+from pvi_pipeline.encoders.spec import Preprocessing, SpecDict, identity_hash, weights_digest
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas.keys import VIEWS
 
@@ -172,7 +172,7 @@ VLM_HF_REPO = "nvidia/GR00T-N1.5-3B"
 
 
 @dataclass(frozen=True)
-class VLMSpec:
+class VLMSpec(SpecDict):
     """The VLM's identity and output geometry: emb [B, max_tokens, width] + mask [B, max_tokens].
 
     image_tokens_per_view: vision tokens per image ((image_size / patch)^2, no pixel shuffle)
@@ -193,18 +193,6 @@ class VLMSpec:
     out_dtype: str
     num_params: int = 0
     config: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["preprocessing"] = self.preprocessing.to_dict()
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> VLMSpec:
-        d = dict(d)
-        p = dict(d.pop("preprocessing"))
-        p["mean"], p["std"] = tuple(p["mean"]), tuple(p["std"])
-        return cls(preprocessing=Preprocessing(**p), **d)
 
 
 def _preprocessing(config: dict[str, Any]) -> Preprocessing:
