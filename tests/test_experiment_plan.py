@@ -64,6 +64,8 @@ def test_unknown_study_names_the_known_ones():
 
 def test_config_file_errors_name_the_file(tmp_path: Path):
     bad = tmp_path / "bad.json"
-    bad.write_text('{"name": "x", "demos": {"tasks": ["a"]}, "runs": [{"name": "a", "method": "none"}, {"name": "a", "method": "pvi"}]}')
+    bad.write_text(
+        '{"name": "x", "demos": {"tasks": ["a"]}, "runs": [{"name": "a", "method": "none"}, {"name": "a", "method": "pvi"}]}'
+    )
     with pytest.raises(UserError, match="(?s)bad.json.*unique"):
         load_experiment(str(bad))
