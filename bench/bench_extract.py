@@ -31,20 +31,20 @@ from pathlib import Path
 
 def _time_preprocess() -> dict[str, float]:
     """Wrap `preprocess` where the encoder modules imported it; returns the running total."""
-    from pvi_pipeline.encoders import dinov2, vjepa2, vlm
+    from pvi_pipeline.encoders import base, vlm
+    from pvi_pipeline.encoders.preprocessing import preprocess
 
     spent = {"preprocess_s": 0.0}
-    original = vjepa2.preprocess
 
     def timed(*args, **kwargs):
         t0 = time.perf_counter()
         try:
-            return original(*args, **kwargs)
+            return preprocess(*args, **kwargs)
         finally:
             spent["preprocess_s"] += time.perf_counter() - t0
 
-    for module in (vjepa2, dinov2, vlm):
-        module.preprocess = timed
+    base.preprocess_frames = timed  # the video/image encoders (FrozenEncoder.preprocess)
+    vlm.preprocess = timed
     return spent
 
 

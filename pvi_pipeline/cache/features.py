@@ -24,6 +24,14 @@ def episode_views(episode: Episode) -> list[str]:
     return known + [v for v in episode.frames if v not in known]
 
 
+def _gather_prepped(views, positions: np.ndarray):
+    """V x [F, 3, c, c] preprocessed frames, positions [B, T] -> [B, V, T, 3, c, c]."""
+    import torch
+
+    idx = torch.from_numpy(positions)
+    return torch.stack([v[idx] for v in views], dim=1)
+
+
 def anchors(num_frames: int, anchor_stride: int) -> np.ndarray:
     """Anchor frames of an episode: 0, K, 2K, ... < num_frames (int64)."""
     return np.arange(0, num_frames, anchor_stride, dtype=np.int64)
@@ -148,10 +156,22 @@ def extract_episode_features(
         else:
             outputs[name].append(block)
 
+    # Each frame is preprocessed once per encoder (it appears in up to T windows), then windows
+    # are gathered from the preprocessed frames: the same values `enc.encode(clip)` computes.
+    frame_ids = {enc.name: np.unique(windows[:, -1:] if enc.spec.frames == "last" else windows) for enc in encoders}
+    prepped = {}
+    for enc in encoders:
+        ids = frame_ids[enc.name]
+        prepped[enc.name] = (
+            np.searchsorted(ids, windows[:, -1:] if enc.spec.frames == "last" else windows),
+            [timed(f"encode_{enc.name}_s", enc.preprocess, torch.from_numpy(f[ids])) for f in per_view],
+        )  # (positions [n, T'], V x [len(ids), 3, crop, crop])
+
     for lo in range(0, len(anchor), batch_size):
-        clip = torch.from_numpy(timed("gather_s", gather_windows, per_view, windows[lo : lo + batch_size]))
         for enc in encoders:
-            out = timed(f"encode_{enc.name}_s", enc.encode, clip)  # [B, N, d_E]
+            pos, views = prepped[enc.name]
+            x = timed("gather_s", _gather_prepped, views, pos[lo : lo + batch_size])  # [B, V, T', 3, c, c]
+            out = timed(f"encode_{enc.name}_s", enc.encode_preprocessed, x)  # [B, N, d_E]
             _check_finite(out, episode, enc.name, int(anchor[lo]))
             emit(enc.name, lo, to_stored(out))
         if vlm is not None:

@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from pvi_pipeline.encoders.preprocessing import as_uint8_tensor
+from pvi_pipeline.encoders.preprocessing import preprocess as preprocess_frames
 from pvi_pipeline.encoders.spec import EncoderSpec
 from pvi_pipeline.errors import UserError
 
@@ -69,8 +70,8 @@ class FrozenEncoder(nn.Module):
         if last_tubelet_only:
             raise UserError(f"encoder option last_tubelet_only: only V-JEPA2 has tubelets, not {cls.name}")
 
-    def _encode(self, frames: torch.Tensor) -> torch.Tensor:
-        """uint8 [B, V, T, H, W, 3] on the model's device -> [B, V·N, d_E] in the model dtype."""
+    def _forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Preprocessed float [B, V, T, 3, crop, crop] on the model's device -> [B, V·N, d_E]."""
         raise NotImplementedError
 
     # ---- the contract other layers use ----
@@ -99,8 +100,26 @@ class FrozenEncoder(nn.Module):
     def encode(self, frames: torch.Tensor) -> torch.Tensor:
         """uint8 frames [B, V, T, H, W, 3] -> tokens [B, N_total, d_E] (out_dtype, model device)."""
         frames = as_uint8_tensor(frames, 6, "[B, V, T, H, W, 3]", f"{self.name} frames")
-        b, v, t = frames.shape[:3]
-        out = self._encode(frames.to(self.device, non_blocking=True))
+        if self.spec.frames == "last":
+            frames = frames[:, :, -1:]  # an image encoder sees the current frame only
+        b, v, t, h, w, _ = frames.shape
+        x = self.preprocess(frames.reshape(b * v * t, h, w, 3))
+        return self.encode_preprocessed(x.reshape(b, v, t, *x.shape[1:]))
+
+    @torch.no_grad()
+    def preprocess(self, frames: torch.Tensor) -> torch.Tensor:
+        """uint8 frames [N, H, W, 3] -> float [N, 3, crop, crop] on the model's device.
+
+        Per frame, so extract can preprocess each frame of an episode once and gather windows
+        of preprocessed frames (a frame is in up to T windows) with the same result as `encode`.
+        """
+        return preprocess_frames(frames.to(self.device, non_blocking=True), self.spec.preprocessing)
+
+    @torch.no_grad()
+    def encode_preprocessed(self, x: torch.Tensor) -> torch.Tensor:
+        """float [B, V, T, 3, crop, crop] from `preprocess` -> tokens [B, N_total, d_E]."""
+        b, v, t = x.shape[:3]
+        out = self._forward(x)
         expected = (b, self.tokens(t, v), self.width)
         if tuple(out.shape) != expected:
             raise RuntimeError(f"{self.name}: output {tuple(out.shape)} does not match its spec {expected}")

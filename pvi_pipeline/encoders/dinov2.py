@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from pvi_pipeline.encoders.base import FrozenEncoder
-from pvi_pipeline.encoders.preprocessing import pool_patch_grid, preprocess
+from pvi_pipeline.encoders.preprocessing import pool_patch_grid
 from pvi_pipeline.encoders.spec import EncoderSpec, Preprocessing, short_side_for_crop
 
 # Crop used for DINOv2 when a config does not say otherwise: the paper's 384.
@@ -67,10 +67,10 @@ class DINOv2Encoder(FrozenEncoder):
         with torch.device("meta"):
             return model_cls(model_cls.config_class.from_dict(config))
 
-    def _encode(self, frames: torch.Tensor) -> torch.Tensor:
-        b, v, _, h, w, _ = frames.shape
+    def _forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, v = x.shape[:2]
         p, spec = self.spec.preprocessing, self.spec
-        x = preprocess(frames[:, :, -1].reshape(b * v, h, w, 3), p)  # current frame: [B·V, 3, crop, crop]
+        x = x[:, :, -1].reshape(b * v, 3, p.crop, p.crop)  # current frame only: [B·V, 3, crop, crop]
         dtype = next(self.model.parameters()).dtype
         hidden = self.model(pixel_values=x.to(dtype)).last_hidden_state  # [B·V, 1 + R + g², d]
         skip = 1 + int(getattr(self.model.config, "num_register_tokens", 0))  # CLS + registers

@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from pvi_pipeline.encoders.base import FrozenEncoder
-from pvi_pipeline.encoders.preprocessing import pool_patch_grid, preprocess
+from pvi_pipeline.encoders.preprocessing import pool_patch_grid
 from pvi_pipeline.encoders.spec import EncoderSpec, Preprocessing, short_side_for_crop
 from pvi_pipeline.errors import UserError
 
@@ -63,10 +63,9 @@ class VJEPA2Encoder(FrozenEncoder):
         with torch.device("meta"):
             return VJEPA2Model(VJEPA2Config.from_dict(config)).encoder
 
-    def _encode(self, frames: torch.Tensor) -> torch.Tensor:
-        b, v, t, h, w, _ = frames.shape
+    def _forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, v, t = x.shape[:3]
         p, spec = self.spec.preprocessing, self.spec
-        x = preprocess(frames.reshape(b * v * t, h, w, 3), p)  # [B·V·T, 3, crop, crop]
         x = x.reshape(b * v, t, 3, p.crop, p.crop)  # [B·V, T, C, H, W] (HF layout)
         dtype = next(self.model.parameters()).dtype
         tokens = self.model(pixel_values_videos=x.to(dtype)).last_hidden_state  # [B·V, slots·g², d]
