@@ -158,6 +158,8 @@ def extract_episode_features(
 
     # Each frame is preprocessed once per encoder (it appears in up to T windows), then windows
     # are gathered from the preprocessed frames: the same values `enc.encode(clip)` computes.
+    # Memory: float32 frames of one episode on the encoder's device, e.g. 300 frames x 3 views at
+    # 384 px = 1.6 GB for V-JEPA2 ViT-g.
     frame_ids = {enc.name: np.unique(windows[:, -1:] if enc.spec.frames == "last" else windows) for enc in encoders}
     prepped = {}
     for enc in encoders:
