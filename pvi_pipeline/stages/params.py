@@ -4,10 +4,9 @@
     pvi-pipeline params --all
 
 Everything is built on the meta device (no weights, no memory): the action head and method from
-pvi_pipeline.models, the VLM (Eagle 2.5 as in GR00T N1.5: SigLIP so400m incl. its pooling head, the
-Linear connector, Qwen3-1.7B truncated to 12 layers + final norm, lm_head counted as its own tensor)
-and the aux encoders (V-JEPA2 ViT-g/384 encoder without predictor, DINOv2-giant) from their
-transformers configs. `--preset` changes the action head only; VLM and encoder rows are always the
+pvi_pipeline.models; the VLM (Eagle 2.5 as in GR00T N1.5, lm_head counted as its own tensor) and
+the aux encoders (V-JEPA2 ViT-g/384 encoder without predictor, DINOv2-giant) from the encoder
+presets' configs (`encoders.spec_from_preset`), the same ones extract uses. `--preset` changes the action head only; VLM and encoder rows are always the
 paper-size models. Read-only: writes nothing.
 """
 
@@ -28,69 +27,22 @@ AUX_CHOICES: dict[str, list[tuple[str, str]]] = {
 
 @functools.cache
 def encoder_params(name: str) -> tuple[int, int]:
-    """(parameter count, output width d_E) of a frozen aux encoder, built on the meta device."""
-    import torch
-    from transformers import Dinov2Config, Dinov2Model, VJEPA2Config, VJEPA2Model
+    """(parameter count, output width d_E) of a frozen aux encoder preset, from its config alone."""
+    from pvi_pipeline.encoders import spec_from_preset
 
-    with torch.device("meta"):
-        if name == "vjepa2-vitg-384":  # facebook/vjepa2-vitg-fpc64-384
-            cfg = VJEPA2Config(
-                hidden_size=1408,
-                num_hidden_layers=40,
-                num_attention_heads=22,
-                mlp_ratio=48 / 11,
-                crop_size=384,
-            )
-            model = VJEPA2Model(cfg)
-            count = sum(p.numel() for n, p in model.named_parameters() if n.startswith("encoder."))
-        elif name == "dinov2-giant":  # facebook/dinov2-giant
-            cfg = Dinov2Config(
-                hidden_size=1536,
-                num_hidden_layers=40,
-                num_attention_heads=24,
-                mlp_ratio=4,
-                use_swiglu_ffn=True,
-                image_size=518,
-                patch_size=14,
-            )
-            count = sum(p.numel() for p in Dinov2Model(cfg).parameters())
-        else:
-            raise ValueError(f"unknown encoder {name!r}; known: vjepa2-vitg-384, dinov2-giant")
-    return count, cfg.hidden_size
+    spec = spec_from_preset(name)  # counted on the meta device; V-JEPA2 without its predictor
+    return spec.num_params, spec.width
 
 
 @functools.cache
 def vlm_params() -> int:
-    """GR00T N1.5's Eagle 2.5 VLM (reference §3.1), lm_head counted separately (the paper's 1.655 B)."""
-    import torch
-    from transformers import Qwen3Config, Qwen3Model, SiglipVisionConfig, SiglipVisionModel
+    """GR00T N1.5's Eagle 2.5 VLM (reference §3.1) with lm_head counted separately, as the paper
+    does (1.655 B): the `vlm-groot-n1.5` preset stops at the final norm, and lm_head is tied."""
+    from pvi_pipeline.encoders import spec_from_preset
 
-    with torch.device("meta"):
-        vision = SiglipVisionModel(
-            SiglipVisionConfig(
-                hidden_size=1152,
-                num_hidden_layers=27,
-                num_attention_heads=16,
-                intermediate_size=4304,
-                patch_size=14,
-                image_size=224,
-                vision_use_head=True,
-            )
-        )
-        qwen_cfg = Qwen3Config(
-            vocab_size=151680,
-            hidden_size=2048,
-            intermediate_size=6144,
-            num_hidden_layers=12,
-            num_attention_heads=16,
-            num_key_value_heads=8,
-            head_dim=128,
-            tie_word_embeddings=True,
-        )
-        llm = Qwen3Model(qwen_cfg)
-        mlp1 = torch.nn.Linear(1152, 2048)
-    lm_head = qwen_cfg.vocab_size * qwen_cfg.hidden_size
-    return sum(p.numel() for m in (vision, llm, mlp1) for p in m.parameters()) + lm_head
+    spec = spec_from_preset("vlm-groot-n1.5")
+    language = spec.config["language"]
+    return spec.num_params + language["vocab_size"] * language["hidden_size"]
 
 
 def breakdown(
