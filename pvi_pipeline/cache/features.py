@@ -24,12 +24,57 @@ def episode_views(episode: Episode) -> list[str]:
     return known + [v for v in episode.frames if v not in known]
 
 
-def _gather_prepped(views, positions: np.ndarray):
-    """V x [F, 3, c, c] preprocessed frames, positions [B, T] -> [B, V, T, 3, c, c]."""
-    import torch
+def _frames_seen(enc: Any, windows: np.ndarray) -> np.ndarray:
+    """The frame indices an encoder sees per sample: the whole window, or its last frame."""
+    return windows[:, -1:] if enc.spec.frames == "last" else windows
 
-    idx = torch.from_numpy(positions)
-    return torch.stack([v[idx] for v in views], dim=1)
+
+class _PreprocessedEpisode:
+    """Every frame an encoder needs, preprocessed once, and windows gathered from them.
+
+    Encoders with the same preprocessing on the same device share one tensor (V-JEPA2 and DINOv2
+    both crop 384 px in the paper). A frame is in up to T windows, so preprocessing it once and
+    gathering windows of preprocessed frames does 1/T of the work of preprocessing every window;
+    the values equal `enc.encode(clip)` (per-frame ops, batch-independent). Windows are gathered
+    with one `index_select` into a buffer reused across batches: a fresh 19 MB tensor per batch
+    costs 7x more than the copy itself in page faults.
+    Memory: float32 frames of one episode, e.g. 300 frames x 3 views at 384 px = 1.6 GB.
+    """
+
+    def __init__(self, encoders: list[Any], per_view: list[np.ndarray], windows: np.ndarray, timed):
+        import torch
+
+        groups: dict[tuple[Any, str], list[Any]] = {}
+        for enc in encoders:
+            groups.setdefault((enc.spec.preprocessing, str(enc.device)), []).append(enc)
+        self._flat: dict[str, Any] = {}  # encoder name -> float [V·F, 3, c, c]
+        self._index: dict[str, Any] = {}  # encoder name -> int64 [n, V, T'] rows of _flat
+        self._buffers: dict[str, Any] = {}
+        views = len(per_view)
+        for members in groups.values():
+            ids = np.unique(np.concatenate([_frames_seen(e, windows).ravel() for e in members]))
+            frames = torch.from_numpy(np.stack([f[ids] for f in per_view]))  # [V, F, H, W, 3]
+            flat = timed("preprocess_s", members[0].preprocess, frames.flatten(0, 1))  # [V·F, 3, c, c]
+            for enc in members:
+                rows = (
+                    np.arange(views)[None, :, None] * len(ids)
+                    + np.searchsorted(ids, _frames_seen(enc, windows))[:, None, :]
+                )
+                self._flat[enc.name] = flat
+                self._index[enc.name] = torch.from_numpy(rows).to(flat.device)
+
+    def windows(self, enc: Any, lo: int, hi: int):
+        """Samples lo:hi as float [B, V, T', 3, c, c] (a view of a reused buffer: valid until the next call)."""
+        import torch
+
+        flat, index = self._flat[enc.name], self._index[enc.name][lo:hi]
+        rows = index.numel()
+        buffer = self._buffers.get(enc.name)
+        if buffer is None or len(buffer) < rows:
+            buffer = self._buffers[enc.name] = flat.new_empty((rows, *flat.shape[1:]))
+        out = buffer[:rows]
+        torch.index_select(flat, 0, index.flatten(), out=out)
+        return out.view(*index.shape, *flat.shape[1:])
 
 
 def anchors(num_frames: int, anchor_stride: int) -> np.ndarray:
@@ -85,18 +130,6 @@ def _check_finite(x, episode: Episode, field: str, first_anchor: int) -> None:
         )
 
 
-def gather_windows(per_view: list[np.ndarray], windows: np.ndarray) -> np.ndarray:
-    """Window clips from each view's decoded frames, one copy per view.
-
-    per_view: V arrays uint8 [T_ep, H, W, 3]; windows: int [B, T] frame indices.
-    Returns uint8 [B, V, T, H, W, 3] (C-contiguous, the encoders' layout)."""
-    b, t = windows.shape
-    clip = np.empty((b, len(per_view), t, *per_view[0].shape[1:]), dtype=np.uint8)
-    for v, frames in enumerate(per_view):
-        clip[:, v] = frames[windows]
-    return clip
-
-
 def extract_episode_features(
     episode: Episode,
     encoders: list[Any],
@@ -122,9 +155,10 @@ def extract_episode_features(
     With `sink`, the large outputs (encoder tokens, vl_embs) are handed to
     `sink(name, first_sample, block)` batch by batch as they are computed (so a writer can store
     them while the next batch encodes) and left out of the returned dict.
-    `timings` (optional) accumulates seconds: "encode_s" (inside encoder/VLM `encode()` calls,
-    their preprocessing included; also per model as "encode_<name>_s"), "gather_s" (window
-    clips from the decoded frames) and "total_s". Raises DatasetError (episode, file, field) on
+    `timings` (optional) accumulates seconds: "encode_s" (the encoders' and VLM's work, their
+    preprocessing included: "preprocess_s" for the encoders' per-episode frame preprocessing,
+    "encode_<name>_s" per model forward, the VLM's own preprocessing inside its call),
+    "gather_s" (windows of preprocessed frames) and "total_s". Raises DatasetError (episode, file, field) on
     mismatched lengths or NaN/inf.
     """
     import torch
@@ -156,31 +190,18 @@ def extract_episode_features(
         else:
             outputs[name].append(block)
 
-    # Each frame is preprocessed once per encoder (it appears in up to T windows), then windows
-    # are gathered from the preprocessed frames: the same values `enc.encode(clip)` computes.
-    # Memory: float32 frames of one episode on the encoder's device, e.g. 300 frames x 3 views at
-    # 384 px = 1.6 GB for V-JEPA2 ViT-g.
-    frame_ids = {enc.name: np.unique(windows[:, -1:] if enc.spec.frames == "last" else windows) for enc in encoders}
-    prepped = {}
-    for enc in encoders:
-        ids = frame_ids[enc.name]
-        prepped[enc.name] = (
-            np.searchsorted(ids, windows[:, -1:] if enc.spec.frames == "last" else windows),
-            [timed(f"encode_{enc.name}_s", enc.preprocess, torch.from_numpy(f[ids])) for f in per_view],
-        )  # (positions [n, T'], V x [len(ids), 3, crop, crop])
-
+    prepped = _PreprocessedEpisode(encoders, per_view, windows, timed)
+    current = np.stack([f[anchor] for f in per_view], axis=1) if vlm is not None else None  # [n, V, H, W, 3]
     for lo in range(0, len(anchor), batch_size):
+        hi = min(lo + batch_size, len(anchor))
         for enc in encoders:
-            pos, views = prepped[enc.name]
-            x = timed("gather_s", _gather_prepped, views, pos[lo : lo + batch_size])  # [B, V, T', 3, c, c]
+            x = timed("gather_s", prepped.windows, enc, lo, hi)  # [B, V, T', 3, c, c]
             out = timed(f"encode_{enc.name}_s", enc.encode_preprocessed, x)  # [B, N, d_E]
             _check_finite(out, episode, enc.name, int(anchor[lo]))
             emit(enc.name, lo, to_stored(out))
         if vlm is not None:
-            current = torch.from_numpy(
-                timed("gather_s", gather_windows, per_view, anchor[lo : lo + batch_size, None])[:, :, 0]
-            )  # [B, V, H, W, 3]
-            emb, mask = timed(f"encode_{VLM_FEATURE}_s", vlm.encode, current, [episode.task] * len(current))
+            images = torch.from_numpy(current[lo:hi])  # [B, V, H, W, 3]
+            emb, mask = timed(f"encode_{VLM_FEATURE}_s", vlm.encode, images, [episode.task] * len(images))
             _check_finite(emb, episode, VLM_FEATURE, int(anchor[lo]))
             emit(VLM_FEATURE, lo, to_stored(emb))  # [B, S, D]
             outputs["vl_mask"].append(mask.cpu().numpy().astype(bool))  # [B, S]
@@ -194,7 +215,9 @@ def extract_episode_features(
     result["frame_index"] = anchor
     result["task_index"] = np.full(n, episode.task_index, dtype=np.int64)
     if timings is not None:
-        spent["encode_s"] = sum(v for k, v in spent.items() if k.startswith("encode_"))
+        spent["encode_s"] = spent.get("preprocess_s", 0.0) + sum(
+            v for k, v in spent.items() if k.startswith("encode_")
+        )
         spent["total_s"] = time.perf_counter() - start
         for k, v in spent.items():
             timings[k] = timings.get(k, 0.0) + v
