@@ -8,15 +8,14 @@ and bytes on disk per sample vs the raw frames.
 Writes a synthetic LeRobot dataset (data layer's writer) and extracts it with the tiny presets
 (or --encoder/--vlm of your choice) into a fresh store. Models are loaded before the clock starts.
 
-What is counted as what (one worker):
-  encode()          wall time inside `encoder.encode` / `vlm.encode` calls, as `extract` records it
-  model forward     encode() minus the time inside `encoders.preprocessing.preprocess` (resize,
-                    crop, normalize; timed here by wrapping that function, in this process only)
-  outside forward   1 - model forward / wall (the strict metric: preprocessing counts as overhead)
-  outside encode()  1 - encode() / wall (preprocessing counts as encoder work)
-Decode, chunk writes, os.sync and commits run on the I/O thread, overlapped with encoding; they
-show in the wall time only where the main thread waits for them ("waiting for decode", "waiting
-for the last commit").
+What is counted as what (one worker, two threads):
+  main thread       the model forwards (`encode_preprocessed` of each encoder and the VLM), the
+                    window gather from preprocessed frames, finite checks and copies to numpy
+  I/O thread        decode + `prepare_episode` (checks, windows, every frame preprocessed once)
+                    of the next unit, chunk writes and commits of the previous ones: overlapped
+                    with the forwards; in the wall time only where the main thread waits for it
+  outside forward   1 - model forward / wall: everything but the encoders' own forward counts,
+                    decode, preprocessing and writes included (as far as they are not hidden)
 """
 
 from __future__ import annotations
@@ -27,25 +26,6 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-
-
-def _time_preprocess() -> dict[str, float]:
-    """Wrap `preprocess` where the encoder modules imported it; returns the running total."""
-    from pvi_pipeline.encoders import base, vlm
-    from pvi_pipeline.encoders.preprocessing import preprocess
-
-    spent = {"preprocess_s": 0.0}
-
-    def timed(*args, **kwargs):
-        t0 = time.perf_counter()
-        try:
-            return preprocess(*args, **kwargs)
-        finally:
-            spent["preprocess_s"] += time.perf_counter() - t0
-
-    base.preprocess_frames = timed  # the video/image encoders (FrozenEncoder.preprocess)
-    vlm.preprocess = timed
-    return spent
 
 
 def main() -> None:
@@ -95,9 +75,7 @@ def main() -> None:
             torch_threads=args.threads,
         )
         store = prepare_store(job, make_plan(job))
-        pre = None
         if args.workers == 1:
-            pre = _time_preprocess()
             extractor = Extractor(job, store)  # model load is not part of the per-window cost
             profiler = None
             if args.profile:
@@ -135,31 +113,27 @@ def main() -> None:
             f"windows: {windows} in {wall:.2f} s = {windows / wall:.1f} windows/s; first claim -> last commit "
             f"{steady:.2f} s = {windows / steady:.1f} windows/s"
         )
-        if pre is not None:
+        if args.workers == 1:
             total = {}
             for r in results:
                 for k, v in r.timings.items():
                     total[k] = total.get(k, 0.0) + v
-            enc, prep = total.get("encode_s", 0.0), pre["preprocess_s"]
+            fwd, gather, wait_prep = total["encode_s"], total["gather_s"], total["wait_load_s"]
             per_model = ", ".join(
                 f"{k[7:-2]} {v:.2f}" for k, v in total.items() if k.startswith("encode_") and k != "encode_s"
             )
-            other = wall - enc - total.get("gather_s", 0) - total.get("wait_load_s", 0)
+            other = wall - fwd - gather - wait_prep
             print(
-                f"main thread ({wall:.2f} s): encode() {enc:.2f} s ({per_model}) = model forward "
-                f"{enc - prep:.2f} s + preprocess() {prep:.2f} s; window gather {total.get('gather_s', 0):.2f} s; "
-                f"waiting for decode {total.get('wait_load_s', 0):.2f} s; other {other:.2f} s "
-                "(finite checks, copies to numpy, ledger, waiting for the last commit)"
+                f"main thread ({wall:.2f} s): model forward {fwd:.2f} s ({per_model}); window gather "
+                f"{gather:.2f} s; waiting for the I/O thread's decode + preprocessing {wait_prep:.2f} s; "
+                f"other {other:.2f} s (finite checks, copies to numpy, claims, waiting for the last commit)"
             )
             print(
-                f"I/O thread (overlapped): decode {total.get('load_s', 0):.2f} s, zarr writes "
-                f"{total.get('write_s', 0):.2f} s, os.sync {total.get('sync_s', 0):.2f} s, "
-                f"commits {total.get('commit_s', 0):.2f} s"
+                f"I/O thread (overlapped): decode {total['load_s']:.2f} s, preprocessing and checks "
+                f"{total['prepare_s']:.2f} s, chunk writes {total.get('write_s', 0):.2f} s, "
+                f"os.sync {total.get('sync_s', 0):.2f} s, commits {total.get('commit_s', 0):.2f} s"
             )
-            print(
-                f"outside the model forward: {1 - (enc - prep) / wall:.0%} of wall time; "
-                f"outside encode() (preprocessing counted as encoder): {1 - enc / wall:.0%}"
-            )
+            print(f"outside the model forward: {1 - fwd / wall:.0%} of wall time (goal <= 20 %)")
         print(
             f"bytes on disk per sample: {disk / windows / 1e3:.1f} KB; raw uint8 frames of the anchor: "
             f"{raw / windows / 1e3:.1f} KB (ratio {disk / raw:.2f})"

@@ -162,3 +162,45 @@ def test_streamed_writes_need_every_sample(tmp_path):
     assert store.is_committed(unit.id) and marker["num_samples"] == n
     back = store.read_unit(unit.id)
     assert all(np.array_equal(back[k], arrays[k]) for k in arrays)
+
+
+@pytest.mark.parametrize("streamed", [True, False])
+def test_chunk_files_are_the_bytes_zarr_writes(tmp_path, streamed):
+    """Large uncompressed features are written as chunk files directly (no zarr call per
+    chunk); each file must be exactly what zarr itself writes for the same array."""
+    import json
+
+    import zarr
+
+    store, layout = _empty(tmp_path)
+    unit = store.units()[0]
+    arrays = synthetic_arrays(layout, unit)
+    rng = np.random.default_rng(0)
+    arrays["vjepa2"] = rng.integers(0, 2**16, arrays["vjepa2"].shape, dtype=np.uint16)
+    if streamed:
+        writer = store.unit_writer(unit)
+        writer.write("vjepa2", 2, arrays["vjepa2"][2:])
+        writer.write("vjepa2", 0, arrays["vjepa2"][:2])
+        writer.commit({k: v for k, v in arrays.items() if k != "vjepa2"})
+    else:
+        store.write_unit(unit, arrays)
+    ours = store.path / "vjepa2" / "ep_00_000000"
+    meta = json.loads((ours / "zarr.json").read_text())
+    assert meta["codecs"] == [{"name": "bytes", "configuration": {"endian": "little"}}]
+    theirs = zarr.create_array(
+        store=str(tmp_path / "by_zarr"),
+        shape=meta["shape"],
+        chunks=meta["chunk_grid"]["configuration"]["chunk_shape"],
+        dtype="uint16",
+        fill_value=0,
+        compressors=None,
+        chunk_key_encoding={"name": "default", "separator": "."},
+        zarr_format=3,
+    )
+    theirs[...] = arrays["vjepa2"]
+    names = sorted(f for f in os.listdir(ours) if f != "zarr.json")
+    assert names == sorted(f for f in os.listdir(tmp_path / "by_zarr") if f != "zarr.json")
+    assert len(names) == unit.num_samples
+    for name in names:
+        assert (ours / name).read_bytes() == (tmp_path / "by_zarr" / name).read_bytes(), name
+    assert np.array_equal(zarr.open_array(str(ours), mode="r")[...], arrays["vjepa2"])

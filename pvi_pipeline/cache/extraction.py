@@ -6,10 +6,11 @@
     results = run_local(job, store)            # or run_workers(job, store, 4) / run_dask(job, store, addr)
 
 Every driver runs the same steps per unit: claim the unit's lease, skip it if committed, load
-the episode (frames decoded once, on the worker's I/O thread), `extract_episode_features` (on
-the main thread; large outputs stream to a `UnitWriter` on the I/O thread), commit (temp
-folders, one os.sync, rename, done marker), release. `run_local` pipelines units: the next one
-decodes and the previous one commits while the current one encodes. A failure marks the unit
+the episode and prepare it (frames decoded once, every frame preprocessed once; on the worker's
+I/O thread), encode it (`features.encode_prepared`, on the main thread; large outputs stream to a
+`UnitWriter` on the I/O thread), commit (temp folders, one os.sync, rename, done marker),
+release. `run_local` pipelines units: the next one decodes and preprocesses and the previous one
+commits while the current one encodes. A failure marks the unit
 failed with the reason and leaves everything committed untouched.
 """
 
@@ -26,7 +27,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from pvi_pipeline.cache.features import extract_episode_features
+from pvi_pipeline.cache.features import PreparedEpisode, encode_prepared, prepare_episode
 from pvi_pipeline.cache.store import CacheStore, LeaseLost, feature_spec_for
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas.cache import VLM_FEATURE, CacheLayout, DatasetRef, ShrinkOptions, UnitSpec
@@ -321,20 +322,17 @@ class Extractor:
                     f"{[want.shape[-1], want.logical_dtype]}; use the settings the store was made with"
                 )
 
-        # One I/O thread per worker: decodes the next episode and writes chunk files while this
-        # thread runs the encoders (zarr waits on I/O and PyAV decodes with the GIL released).
+        # One I/O thread per worker: decodes and preprocesses the next episode and writes chunk
+        # files while this thread runs the model forwards. Both cores stay busy: decode, file
+        # I/O and the few large preprocessing ops run with the GIL released.
         self.io = ThreadPoolExecutor(1, thread_name_prefix="extract-io")
 
-    def features(self, episode, timings: dict[str, float] | None = None, sink=None) -> dict[str, np.ndarray]:
-        return extract_episode_features(
-            episode,
-            self.encoders,
-            self.vlm,
-            self.window,
-            self.job.anchor_stride,
-            batch_size=self.job.batch_size,
-            timings=timings,
-            sink=sink,
+    def prepare(self, episode) -> PreparedEpisode:
+        return prepare_episode(episode, self.encoders, self.vlm, self.window, self.job.anchor_stride)
+
+    def encode(self, prepared: PreparedEpisode, timings: dict[str, float] | None = None, sink=None):
+        return encode_prepared(
+            prepared, self.encoders, self.vlm, batch_size=self.job.batch_size, timings=timings, sink=sink
         )
 
 
@@ -346,15 +344,16 @@ class _Claimed:
     lease: Any
     started: float  # perf_counter
     claimed_at: float  # time.time(), into the done marker
-    episode: Future
+    prepared: Future  # of (PreparedEpisode, seconds decoding)
 
 
-def _load(job: ExtractJob, unit: UnitSpec) -> tuple[Any, float]:
+def _load(job: ExtractJob, extractor: Extractor, unit: UnitSpec) -> tuple[PreparedEpisode, float]:
+    """I/O thread: decode the episode, then check and preprocess it (`prepare_episode`)."""
     from pvi_pipeline.data.lerobot import load_episode
 
     t0 = time.perf_counter()
     episode = load_episode(job.datasets[unit.dataset_index], unit.episode_index)
-    return episode, time.perf_counter() - t0
+    return extractor.prepare(episode), time.perf_counter() - t0
 
 
 def _claim(job: ExtractJob, store: CacheStore, extractor: Extractor, unit: UnitSpec) -> _Claimed | UnitResult:
@@ -367,7 +366,7 @@ def _claim(job: ExtractJob, store: CacheStore, extractor: Extractor, unit: UnitS
         lease.release()
         return UnitResult(unit.id, "skipped")
     lease.keep_alive(max(0.05, job.lease_timeout_s / 3))
-    return _Claimed(unit, lease, started, time.time(), extractor.io.submit(_load, job, unit))
+    return _Claimed(unit, lease, started, time.time(), extractor.io.submit(_load, job, extractor, unit))
 
 
 def _extract(job: ExtractJob, store: CacheStore, extractor: Extractor, c: _Claimed) -> Future:
@@ -386,9 +385,11 @@ def _extract(job: ExtractJob, store: CacheStore, extractor: Extractor, c: _Claim
     try:
         writer = store.unit_writer(unit)  # clears what a killed attempt left
         t0 = time.perf_counter()
-        episode, timings["load_s"] = c.episode.result()
+        prepared, load_s = c.prepared.result()
         timings["wait_load_s"] = time.perf_counter() - t0
-        arrays = extractor.features(episode, timings, sink)
+        timings["prepare_s"] = prepared.prepare_s
+        timings["load_s"] = load_s - prepared.prepare_s  # decoding
+        arrays = extractor.encode(prepared, timings, sink)
         if len(arrays["frame_index"]) != unit.num_samples:
             raise UserError(
                 f"unit {unit.id}: {len(arrays['frame_index'])} samples, the plan says {unit.num_samples}"

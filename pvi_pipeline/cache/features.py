@@ -1,14 +1,18 @@
 """`extract_episode_features`: one decoded episode -> every per-sample array of the cache.
 
-This is the one function that turns frames into cached features; `extract` calls it per work
-unit and the eval-parity tests call it to check that online features equal cached ones. Windows
-are index arithmetic over the episode's already decoded frames (each frame decoded once).
+This is the one function that turns frames into cached features; the eval-parity tests call it
+to check that online features equal cached ones. It runs in two steps that `extract` puts on two
+threads: `prepare_episode` (checks, windows, every frame preprocessed once; on the I/O thread,
+a few large torch ops that overlap the model forwards) and `encode_prepared` (windows gathered
+from the preprocessed frames, model forwards; on the encoder thread). Windows are index
+arithmetic over the episode's already decoded frames (each frame decoded once).
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -41,7 +45,7 @@ class _PreprocessedEpisode:
     Memory: float32 frames of one episode, e.g. 300 frames x 3 views at 384 px = 1.6 GB.
     """
 
-    def __init__(self, encoders: list[Any], per_view: list[np.ndarray], windows: np.ndarray, timed):
+    def __init__(self, encoders: list[Any], per_view: list[np.ndarray], windows: np.ndarray):
         import torch
 
         groups: dict[tuple[Any, str], list[Any]] = {}
@@ -54,7 +58,7 @@ class _PreprocessedEpisode:
         for members in groups.values():
             ids = np.unique(np.concatenate([_frames_seen(e, windows).ravel() for e in members]))
             frames = torch.from_numpy(np.stack([f[ids] for f in per_view]))  # [V, F, H, W, 3]
-            flat = timed("preprocess_s", members[0].preprocess, frames.flatten(0, 1))  # [V·F, 3, c, c]
+            flat = members[0].preprocess(frames.flatten(0, 1))  # [V·F, 3, c, c]
             for enc in members:
                 rows = (
                     np.arange(views)[None, :, None] * len(ids)
@@ -130,6 +134,111 @@ def _check_finite(x, episode: Episode, field: str, first_anchor: int) -> None:
         )
 
 
+@dataclass
+class PreparedEpisode:
+    """An episode ready for the model forwards (`prepare_episode`)."""
+
+    episode: Episode
+    anchor: np.ndarray  # [n] anchor frames
+    frames: _PreprocessedEpisode  # the encoders' preprocessed frames
+    vlm_pixels: Any | None  # float [n, V, 3, s, s]: the VLM's preprocessed anchor frames
+    small: dict[str, np.ndarray]  # state, action, action_mask, episode/frame/task_index
+    prepare_s: float = 0.0
+
+
+def prepare_episode(
+    episode: Episode, encoders: list[Any], vlm: Any | None, window_spec: Any, anchor_stride: int = 1
+) -> PreparedEpisode:
+    """Check the episode, index its windows and preprocess every frame the models need once.
+
+    Raises DatasetError (episode, file, field) on mismatched lengths or NaN/inf in state/action.
+    Memory: the models' float32 inputs for one episode (see `_PreprocessedEpisode`)."""
+    from pvi_pipeline.data.windows import action_chunk, window_frame_indices
+
+    start = time.perf_counter()
+    _check_episode(episode)
+    per_view = [episode.frames[v] for v in episode_views(episode)]  # V x [T_ep, H, W, 3]
+    anchor = anchors(len(episode), anchor_stride)
+    windows = np.stack(
+        [window_frame_indices(episode.timestamp, int(t), window_spec) for t in anchor]
+    )  # [n, T]
+    chunks = [action_chunk(episode.action, int(t), window_spec.action_horizon) for t in anchor]
+    vlm_pixels = None
+    if vlm is not None:
+        import torch
+
+        current = torch.from_numpy(np.stack([f[anchor] for f in per_view], axis=1))  # [n, V, H, W, 3]
+        vlm_pixels = vlm.preprocess(current.flatten(0, 1)).unflatten(0, current.shape[:2])
+    n = len(anchor)
+    small = {
+        "state": np.ascontiguousarray(episode.state[anchor], dtype=np.float32),
+        "action": np.stack([c for c, _ in chunks]).astype(np.float32),
+        "action_mask": np.stack([m for _, m in chunks]).astype(bool),
+        "episode_index": np.full(n, episode.index, dtype=np.int64),
+        "frame_index": anchor,
+        "task_index": np.full(n, episode.task_index, dtype=np.int64),
+    }
+    frames = _PreprocessedEpisode(encoders, per_view, windows)
+    return PreparedEpisode(episode, anchor, frames, vlm_pixels, small, time.perf_counter() - start)
+
+
+def encode_prepared(
+    prepared: PreparedEpisode,
+    encoders: list[Any],
+    vlm: Any | None,
+    *,
+    batch_size: int = 16,
+    timings: dict[str, float] | None = None,
+    sink: Callable[[str, int, np.ndarray], None] | None = None,
+) -> dict[str, np.ndarray]:
+    """The model forwards over a prepared episode, batch by batch; see `extract_episode_features`.
+
+    `timings` (optional) accumulates seconds: "encode_<name>_s" per model forward, "encode_s"
+    their sum, "gather_s" (windows of preprocessed frames) and "total_s" (this call)."""
+    start = time.perf_counter()
+    episode, anchor = prepared.episode, prepared.anchor
+    outputs: dict[str, list[np.ndarray]] = {enc.name: [] for enc in encoders}
+    if vlm is not None:
+        outputs[VLM_FEATURE], outputs["vl_mask"] = [], []
+    spent: dict[str, float] = {"gather_s": 0.0}
+
+    def timed(key: str, fn, *args):
+        t0 = time.perf_counter()
+        out = fn(*args)
+        spent[key] = spent.get(key, 0.0) + time.perf_counter() - t0
+        return out
+
+    def emit(name: str, lo: int, block: np.ndarray) -> None:
+        if sink is not None:
+            sink(name, lo, block)
+        else:
+            outputs[name].append(block)
+
+    for lo in range(0, len(anchor), batch_size):
+        hi = min(lo + batch_size, len(anchor))
+        for enc in encoders:
+            x = timed("gather_s", prepared.frames.windows, enc, lo, hi)  # [B, V, T', 3, c, c]
+            out = timed(f"encode_{enc.name}_s", enc.encode_preprocessed, x)  # [B, N, d_E]
+            _check_finite(out, episode, enc.name, int(anchor[lo]))
+            emit(enc.name, lo, to_stored(out))
+        if vlm is not None:
+            pixels = prepared.vlm_pixels[lo:hi]  # [B, V, 3, s, s]
+            emb, mask = timed(
+                f"encode_{VLM_FEATURE}_s", vlm.encode_preprocessed, pixels, [episode.task] * (hi - lo)
+            )
+            _check_finite(emb, episode, VLM_FEATURE, int(anchor[lo]))
+            emit(VLM_FEATURE, lo, to_stored(emb))  # [B, S, D]
+            outputs["vl_mask"].append(mask.cpu().numpy().astype(bool))  # [B, S]
+
+    result = {name: np.concatenate(parts) for name, parts in outputs.items() if parts} | prepared.small
+    if timings is not None:
+        spent["encode_s"] = sum(v for k, v in spent.items() if k.startswith("encode_"))
+        spent["total_s"] = time.perf_counter() - start
+        for k, v in spent.items():
+            timings[k] = timings.get(k, 0.0) + v
+    return result
+
+
 def extract_episode_features(
     episode: Episode,
     encoders: list[Any],
@@ -155,70 +264,12 @@ def extract_episode_features(
     With `sink`, the large outputs (encoder tokens, vl_embs) are handed to
     `sink(name, first_sample, block)` batch by batch as they are computed (so a writer can store
     them while the next batch encodes) and left out of the returned dict.
-    `timings` (optional) accumulates seconds: "encode_s" (the encoders' and VLM's work, their
-    preprocessing included: "preprocess_s" for the encoders' per-episode frame preprocessing,
-    "encode_<name>_s" per model forward, the VLM's own preprocessing inside its call),
-    "gather_s" (windows of preprocessed frames) and "total_s". Raises DatasetError (episode, file, field) on
-    mismatched lengths or NaN/inf.
+    `timings` (optional) accumulates seconds: "prepare_s" (`prepare_episode`: checks, windows,
+    preprocessing), the model forwards as "encode_<name>_s" and their sum "encode_s",
+    "gather_s" and "total_s". Raises DatasetError (episode, file, field) on mismatched lengths
+    or NaN/inf.
     """
-    import torch
-
-    from pvi_pipeline.data.windows import action_chunk, window_frame_indices
-
-    start = time.perf_counter()
-    _check_episode(episode)
-    per_view = [episode.frames[v] for v in episode_views(episode)]  # V x [T_ep, H, W, 3]
-    ts = episode.timestamp
-    anchor = anchors(len(episode), anchor_stride)
-    windows = np.stack([window_frame_indices(ts, int(t), window_spec) for t in anchor])  # [n, T]
-    chunks = [action_chunk(episode.action, int(t), window_spec.action_horizon) for t in anchor]
-
-    outputs: dict[str, list[np.ndarray]] = {enc.name: [] for enc in encoders}
-    if vlm is not None:
-        outputs[VLM_FEATURE], outputs["vl_mask"] = [], []
-    spent: dict[str, float] = {"gather_s": 0.0}
-
-    def timed(key: str, fn, *args):
-        t0 = time.perf_counter()
-        out = fn(*args)
-        spent[key] = spent.get(key, 0.0) + time.perf_counter() - t0
-        return out
-
-    def emit(name: str, lo: int, block: np.ndarray) -> None:
-        if sink is not None:
-            sink(name, lo, block)
-        else:
-            outputs[name].append(block)
-
-    prepped = _PreprocessedEpisode(encoders, per_view, windows, timed)
-    current = np.stack([f[anchor] for f in per_view], axis=1) if vlm is not None else None  # [n, V, H, W, 3]
-    for lo in range(0, len(anchor), batch_size):
-        hi = min(lo + batch_size, len(anchor))
-        for enc in encoders:
-            x = timed("gather_s", prepped.windows, enc, lo, hi)  # [B, V, T', 3, c, c]
-            out = timed(f"encode_{enc.name}_s", enc.encode_preprocessed, x)  # [B, N, d_E]
-            _check_finite(out, episode, enc.name, int(anchor[lo]))
-            emit(enc.name, lo, to_stored(out))
-        if vlm is not None:
-            images = torch.from_numpy(current[lo:hi])  # [B, V, H, W, 3]
-            emb, mask = timed(f"encode_{VLM_FEATURE}_s", vlm.encode, images, [episode.task] * len(images))
-            _check_finite(emb, episode, VLM_FEATURE, int(anchor[lo]))
-            emit(VLM_FEATURE, lo, to_stored(emb))  # [B, S, D]
-            outputs["vl_mask"].append(mask.cpu().numpy().astype(bool))  # [B, S]
-
-    n = len(anchor)
-    result = {name: np.concatenate(parts) for name, parts in outputs.items() if parts}
-    result["state"] = np.ascontiguousarray(episode.state[anchor], dtype=np.float32)
-    result["action"] = np.stack([c for c, _ in chunks]).astype(np.float32)
-    result["action_mask"] = np.stack([m for _, m in chunks]).astype(bool)
-    result["episode_index"] = np.full(n, episode.index, dtype=np.int64)
-    result["frame_index"] = anchor
-    result["task_index"] = np.full(n, episode.task_index, dtype=np.int64)
+    prepared = prepare_episode(episode, encoders, vlm, window_spec, anchor_stride)
     if timings is not None:
-        spent["encode_s"] = spent.get("preprocess_s", 0.0) + sum(
-            v for k, v in spent.items() if k.startswith("encode_")
-        )
-        spent["total_s"] = time.perf_counter() - start
-        for k, v in spent.items():
-            timings[k] = timings.get(k, 0.0) + v
-    return result
+        timings["prepare_s"] = timings.get("prepare_s", 0.0) + prepared.prepare_s
+    return encode_prepared(prepared, encoders, vlm, batch_size=batch_size, timings=timings, sink=sink)

@@ -327,12 +327,33 @@ class UnitWriter:
             raise ValueError(f"unit {self.unit.id}, feature {name}: rows {lo}..{lo + len(data)} out of range")
         t0 = time.perf_counter()
         try:
-            self._array(name)[lo : lo + len(data)] = data
+            self._store(name, lo, data)
         except BaseException:
             self.abort()
             raise
         self._covered[name][lo : lo + len(data)] = True
         self.write_s += time.perf_counter() - t0
+
+    def _store(self, name: str, lo: int, data: np.ndarray) -> None:
+        array = self._array(name)
+        if self.store.layout.features[name].large and _plain_bytes(array):
+            self._write_chunk_files(name, array, lo, data)
+        else:
+            array[lo : lo + len(data)] = data
+
+    def _write_chunk_files(self, name: str, array: Any, lo: int, data: np.ndarray) -> None:
+        """Each sample's chunk file written directly: the bytes zarr writes for a chunk with only
+        the little-endian bytes codec (tests/test_cache_store.py compares the files). Zarr's own
+        write runs about 1 ms of Python per chunk (event loop, `to_thread`, temp + rename), and
+        Python on the I/O thread holds the GIL the encoder thread needs between torch ops.
+        No per-file atomicity is needed: the whole folder is published by one rename."""
+        data = np.ascontiguousarray(data, dtype=data.dtype.newbyteorder("<"))
+        zeros = (0,) * (data.ndim - 1)
+        encode_key = array.metadata.chunk_key_encoding.encode_chunk_key
+        folder = self.tmps[name]
+        for i, sample in enumerate(data, start=lo):
+            with open(folder / encode_key((i, *zeros)), "wb") as f:
+                f.write(sample.data)
 
     def abort(self) -> None:
         for tmp in self.tmps.values():
@@ -363,7 +384,7 @@ class UnitWriter:
                 raise ValueError(f"unit {unit.id}: samples of {sorted(gaps)} were never written")
             t0 = time.perf_counter()
             for name, data in arrays.items():
-                self._array(name)[...] = data
+                self._store(name, 0, data)
             t1 = time.perf_counter()
             sync_to_disk()
             t2 = time.perf_counter()
@@ -395,6 +416,14 @@ class UnitWriter:
         } | extra
         self.store.ledger.mark_done(unit.id, marker)
         return marker
+
+
+def _plain_bytes(array: Any) -> bool:
+    """True when a chunk file is exactly the chunk's little-endian bytes (no compressor, no filter)."""
+    from zarr.codecs import BytesCodec
+
+    codecs = array.metadata.codecs
+    return len(codecs) == 1 and isinstance(codecs[0], BytesCodec) and codecs[0].endian.value == "little"
 
 
 def _write_manifest(root: Path, markers: list[dict[str, Any]]):

@@ -328,15 +328,29 @@ class VLMEncoder(nn.Module):
         (emb [B, S, D] in out_dtype, zero on padding; mask bool [B, S], True for real tokens)."""
         images = as_uint8_tensor(images, 5, "[B, V, H, W, 3]", "vlm images")
         b, v, h, w, _ = images.shape
+        pixels = self.preprocess(images.reshape(b * v, h, w, 3))
+        return self.encode_preprocessed(pixels.reshape(b, v, *pixels.shape[1:]), instructions)
+
+    @torch.no_grad()
+    def preprocess(self, images: torch.Tensor) -> torch.Tensor:
+        """uint8 images [N, H, W, 3] -> float [N, 3, s, s] on the model's device (per image, so
+        extract can preprocess a whole episode at once with the same result as `encode`)."""
+        return preprocess(images.to(self.device, non_blocking=True), self.spec.preprocessing)
+
+    @torch.no_grad()
+    def encode_preprocessed(
+        self, pixels: torch.Tensor, instructions: list[str]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """float [B, V, 3, s, s] from `preprocess` + B instructions -> (emb [B, S, D], mask [B, S])."""
+        b, v = pixels.shape[:2]
         if v != self.spec.num_views:
             raise UserError(f"vlm images: {v} views given, the VLM prompt is built for {self.spec.num_views}")
         if len(instructions) != b:
             raise UserError(f"vlm instructions: {len(instructions)} given for a batch of {b}")
         dtype = next(self.backbone.parameters()).dtype
-        pixels = preprocess(images.to(self.device).reshape(b * v, h, w, 3), self.spec.preprocessing)
         ids, mask = self.tokenize(list(instructions))
         ids, mask = ids.to(self.device), mask.to(self.device)
-        hidden = self.backbone(pixels.to(dtype), ids, mask.long())  # [B, S, D]
+        hidden = self.backbone(pixels.flatten(0, 1).to(dtype), ids, mask.long())  # [B, S, D]
         hidden = torch.where(
             mask.unsqueeze(-1), hidden, torch.zeros((), dtype=hidden.dtype, device=hidden.device)
         )
