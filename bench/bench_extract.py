@@ -1,7 +1,7 @@
 """Extraction throughput: windows/s, where the wall time outside the encoders goes (goal: <= 20 %),
 and bytes on disk per sample vs the raw frames.
 
-    python bench/bench_extract.py --episodes 3 --length 40 --frames 8 --threads 1
+    python bench/bench_extract.py --episodes 12 --length 60 --frames 8 --threads 1
     python bench/bench_extract.py --episodes 6 --workers 2 --threads 1     # local processes
     python bench/bench_extract.py --profile 40                            # + cProfile top 40
 

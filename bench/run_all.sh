@@ -19,6 +19,8 @@ run python bench/bench_dataset.py --image-size 96x128
 [ -n "${DEMOS:-}" ] && run python bench/bench_dataset.py --dataset "$DEMOS"
 run python bench/bench_encoders.py --height 96 --width 128 --batch 8 --repeats 5
 run python bench/bench_extract.py --episodes 3 --length 60 --frames 8
+run python bench/bench_extract.py --episodes 12 --length 60 --frames 8
+run python bench/bench_extract.py --episodes 6 --length 300 --frames 8
 run python bench/bench_loader.py
 run python bench/bench_models.py
 run python bench/bench_train.py

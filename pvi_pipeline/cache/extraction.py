@@ -369,6 +369,12 @@ def _claim(job: ExtractJob, store: CacheStore, extractor: Extractor, unit: UnitS
     return _Claimed(unit, lease, started, time.time(), extractor.io.submit(_load, job, extractor, unit))
 
 
+# Encoded blocks may wait for the I/O thread up to this many bytes: it decodes and preprocesses
+# the next episode (0.4 s for 300 tiny frames) before it gets to them, and a tighter bound
+# stalled the encoders (8 blocks: 11 % of wall time on 300-frame episodes).
+MAX_PENDING_WRITE_BYTES = 1 << 30
+
+
 def _extract(job: ExtractJob, store: CacheStore, extractor: Extractor, c: _Claimed) -> Future:
     """Encode a claimed unit on this thread; its chunk writes and its commit queue on the I/O
     thread. Returns a future of the UnitResult, set once the unit is committed (or has failed);
@@ -376,11 +382,17 @@ def _extract(job: ExtractJob, store: CacheStore, extractor: Extractor, c: _Claim
     unit, timings = c.unit, {}
     writer = None
     writes: list[Future] = []
+    pending: dict[int, int] = {}  # id(write future) -> bytes, until known done
 
     def sink(name: str, lo: int, block: np.ndarray) -> None:
         writes.append(extractor.io.submit(writer.write, name, lo, block))
-        while sum(not f.done() for f in writes) > 8:  # bound the blocks waiting in memory
-            next(f for f in writes if not f.done()).result()
+        pending[id(writes[-1])] = block.nbytes
+        for f in writes:  # bound the bytes waiting in memory (they queue behind the next decode)
+            if sum(pending.values()) <= MAX_PENDING_WRITE_BYTES:
+                break
+            if id(f) in pending:
+                f.result()
+                del pending[id(f)]
 
     try:
         writer = store.unit_writer(unit)  # clears what a killed attempt left
