@@ -680,7 +680,7 @@ def summarize(store: CacheStore, results: list[UnitResult], wall_s: float = 0.0)
         f"{committed} of {len(store.units())} units committed in the store"
         + (
             f"; {sum(r.samples for r in done)} windows in {wall_s:.1f} s "
-            f"({enc / wall_s:.0%} of it inside encoder/VLM encode() calls, summed over workers)"
+            f"({enc / wall_s:.0%} of it inside the encoder and VLM forwards, summed over workers)"
             if done and wall_s > 0
             else ""
         )
