@@ -91,3 +91,26 @@ def test_prepare_then_encode_is_the_one_call(models, episode):
         assert np.array_equal(streamed, whole[name]), name
     for name, value in rest.items():
         assert np.array_equal(value, whole[name]), name
+
+
+def test_bf16_models_keep_their_inputs_in_bf16_with_the_same_values(tmp_path, episode):
+    """Preprocessed frames are stored in the models' input dtype (half the memory in bf16): the
+    cast the forward does anyway, done once, so batch-of-one features equal `encode` bitwise."""
+    bf16 = torch.bfloat16
+    encoders = [load_encoder(n, home=tmp_path, dtype=bf16) for n in ("vjepa2-tiny", "dinov2-tiny")]
+    vlm = load_vlm("vlm-tiny", home=tmp_path, dtype=bf16)
+    window = WindowSpec(num_frames=2)
+    prepared = prepare_episode(episode, encoders, vlm, window, anchor_stride=7)
+    assert prepared.vlm_pixels.dtype == bf16
+    assert prepared.frames.windows(encoders[0], 0, 2).dtype == bf16
+    out = encode_prepared(prepared, encoders, vlm, batch_size=1)
+    per_view = [episode.frames[v] for v in episode_views(episode)]
+    for i, t in enumerate(out["frame_index"]):
+        idx = window_frame_indices(episode.timestamp, int(t), window)
+        clip = torch.from_numpy(np.stack([f[idx] for f in per_view])[None])
+        for enc in encoders:
+            assert np.array_equal(
+                out[enc.name][i], enc.encode(clip)[0].view(torch.int16).numpy().view(np.uint16)
+            )
+        emb, _ = vlm.encode(clip[:, :, -1], [episode.task])
+        assert np.array_equal(out["vl_embs"][i], emb[0].view(torch.int16).numpy().view(np.uint16))

@@ -42,7 +42,8 @@ class _PreprocessedEpisode:
     the values equal `enc.encode(clip)` (per-frame ops, batch-independent). Windows are gathered
     with one `index_select` into a buffer reused across batches: a fresh 19 MB tensor per batch
     costs 7x more than the copy itself in page faults.
-    Memory: float32 frames of one episode, e.g. 300 frames x 3 views at 384 px = 1.6 GB.
+    Memory: the frames of one episode in the models' input dtype, e.g. 300 frames x 3 views at
+    384 px = 0.8 GB in bf16 (1.6 GB in float32).
     """
 
     def __init__(self, encoders: list[Any], per_view: list[np.ndarray], windows: np.ndarray):
@@ -59,6 +60,9 @@ class _PreprocessedEpisode:
             ids = np.unique(np.concatenate([_frames_seen(e, windows).ravel() for e in members]))
             frames = torch.from_numpy(np.stack([f[ids] for f in per_view]))  # [V, F, H, W, 3]
             flat = members[0].preprocess(frames.flatten(0, 1))  # [V·F, 3, c, c]
+            dtypes = {e.input_dtype for e in members}
+            if len(dtypes) == 1:  # the forward's own cast, done once here: half the memory in bf16
+                flat = flat.to(dtypes.pop())
             for enc in members:
                 rows = (
                     np.arange(views)[None, :, None] * len(ids)
@@ -168,7 +172,7 @@ def prepare_episode(
         import torch
 
         current = torch.from_numpy(np.stack([f[anchor] for f in per_view], axis=1))  # [n, V, H, W, 3]
-        vlm_pixels = vlm.preprocess(current.flatten(0, 1)).unflatten(0, current.shape[:2])
+        vlm_pixels = vlm.preprocess(current.flatten(0, 1)).unflatten(0, current.shape[:2]).to(vlm.input_dtype)
     n = len(anchor)
     small = {
         "state": np.ascontiguousarray(episode.state[anchor], dtype=np.float32),

@@ -88,6 +88,11 @@ class FrozenEncoder(nn.Module):
     def device(self) -> torch.device:
         return next(self.model.parameters()).device
 
+    @property
+    def input_dtype(self) -> torch.dtype:
+        """The dtype the forward casts its float input to (the weights')."""
+        return next(self.model.parameters()).dtype
+
     def tokens(self, num_frames: int, num_views: int) -> int:
         """N_total per sample for a window of `num_frames` frames from `num_views` views."""
         return self.spec.tokens(num_frames, num_views)

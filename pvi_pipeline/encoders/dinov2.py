@@ -71,8 +71,7 @@ class DINOv2Encoder(FrozenEncoder):
         b, v = x.shape[:2]
         p, spec = self.spec.preprocessing, self.spec
         x = x[:, :, -1].reshape(b * v, 3, p.crop, p.crop)  # current frame only: [B·V, 3, crop, crop]
-        dtype = next(self.model.parameters()).dtype
-        hidden = self.model(pixel_values=x.to(dtype)).last_hidden_state  # [B·V, 1 + R + g², d]
+        hidden = self.model(pixel_values=x.to(self.input_dtype)).last_hidden_state  # [B·V, 1 + R + g², d]
         skip = 1 + int(getattr(self.model.config, "num_register_tokens", 0))  # CLS + registers
         tokens = pool_patch_grid(hidden[:, skip:], p.crop // spec.patch_size, spec.pool)  # [B·V, N, d]
         return tokens.reshape(b, -1, spec.width)  # [B, V·N, d]

@@ -67,8 +67,9 @@ class VJEPA2Encoder(FrozenEncoder):
         b, v, t = x.shape[:3]
         p, spec = self.spec.preprocessing, self.spec
         x = x.reshape(b * v, t, 3, p.crop, p.crop)  # [B·V, T, C, H, W] (HF layout)
-        dtype = next(self.model.parameters()).dtype
-        tokens = self.model(pixel_values_videos=x.to(dtype)).last_hidden_state  # [B·V, slots·g², d]
+        tokens = self.model(
+            pixel_values_videos=x.to(self.input_dtype)
+        ).last_hidden_state  # [B·V, slots·g², d]
         grid = p.crop // spec.patch_size
         if spec.last_tubelet_only:
             # The newest tubelet's tokens; they attended over the whole window.

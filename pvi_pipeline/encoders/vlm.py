@@ -299,6 +299,11 @@ class VLMEncoder(nn.Module):
     def device(self) -> torch.device:
         return next(self.backbone.parameters()).device
 
+    @property
+    def input_dtype(self) -> torch.dtype:
+        """The dtype the forward casts its pixels to (the weights')."""
+        return next(self.backbone.parameters()).dtype
+
     def train(self, mode: bool = True) -> VLMEncoder:
         return super().train(False)
 
@@ -347,10 +352,9 @@ class VLMEncoder(nn.Module):
             raise UserError(f"vlm images: {v} views given, the VLM prompt is built for {self.spec.num_views}")
         if len(instructions) != b:
             raise UserError(f"vlm instructions: {len(instructions)} given for a batch of {b}")
-        dtype = next(self.backbone.parameters()).dtype
         ids, mask = self.tokenize(list(instructions))
         ids, mask = ids.to(self.device), mask.to(self.device)
-        hidden = self.backbone(pixels.flatten(0, 1).to(dtype), ids, mask.long())  # [B, S, D]
+        hidden = self.backbone(pixels.flatten(0, 1).to(self.input_dtype), ids, mask.long())  # [B, S, D]
         hidden = torch.where(
             mask.unsqueeze(-1), hidden, torch.zeros((), dtype=hidden.dtype, device=hidden.device)
         )
