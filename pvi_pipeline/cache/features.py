@@ -156,7 +156,7 @@ def prepare_episode(
     """Check the episode, index its windows and preprocess every frame the models need once.
 
     Raises DatasetError (episode, file, field) on mismatched lengths or NaN/inf in state/action.
-    Memory: the models' float32 inputs for one episode (see `_PreprocessedEpisode`)."""
+    Memory: the models' inputs for one episode, in their dtype (see `_PreprocessedEpisode`)."""
     from pvi_pipeline.data.windows import action_chunk, window_frame_indices
 
     start = time.perf_counter()
