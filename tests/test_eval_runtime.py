@@ -132,3 +132,28 @@ def test_rollout_seeds_never_reuse_a_training_demo_seed(runs, tmp_path):
             )
         )
     assert not (tmp_path / "clash" / "rollouts.parquet").exists()
+
+
+@pytest.mark.parametrize(
+    "run_name, action_steps, most", [("pvi", 5, 0.5), ("pvi", 8, 1.0), ("base", 8, 0.15)]
+)
+def test_rendering_only_the_frames_windows_use_gives_the_same_rollout(runs, run_name, action_steps, most):
+    """run_rollout renders a step only if the policy's windows will read it: the actions must
+    equal those of a rollout that renders every frame."""
+    from pvi_pipeline.evaluation.rollout import run_rollout
+    from pvi_pipeline.sim import get_task, make_env
+
+    _, base, pvi = runs
+    seed = EVAL_SEED_BASE + 3
+    run = {"pvi": pvi, "base": base}[run_name]  # V-JEPA2 windows + VLM / the VLM only
+    policy = RunPolicy.from_run(run, action_steps=action_steps, sample_steps=2)
+    every_frame = _rollout_actions(policy, seed=seed, steps=40)
+    env = make_env(helpers.TASK, image_size=helpers.IMAGE_SIZE, render=True)
+    rendered, actions = [], []
+    step, act = env.step, policy.act
+    env.step = lambda a, render=True: rendered.append(render) or step(a, render)
+    policy.act = lambda obs: actions.append(act(obs)) or actions[-1]
+    result = run_rollout(env, policy, get_task(helpers.TASK), seed, max_steps=40)
+    env.close()
+    assert result.steps == 40 and np.array_equal(np.stack(actions), every_frame)
+    assert 0 < sum(rendered) <= most * len(rendered), sum(rendered)

@@ -53,6 +53,7 @@ def run_rollout(env, policy, task, seed: int, max_steps: int, record: bool = Fal
     obs = env.reset(seed)
     policy.reset(env, task, seed)
     frames = [side_by_side(obs["images"])] if record else None
+    wants_frame = getattr(policy, "wants_frame", None)  # render only the frames the policy uses
     success = aborted = False
     steps = 0
     while steps < max_steps:
@@ -60,7 +61,7 @@ def run_rollout(env, policy, task, seed: int, max_steps: int, record: bool = Fal
         if not np.all(np.isfinite(action)):
             aborted = True
             break
-        obs = env.step(action)
+        obs = env.step(action, render=record or wants_frame is None or wants_frame(steps + 1))
         steps += 1
         if record:
             frames.append(side_by_side(obs["images"]))

@@ -48,12 +48,14 @@ class FrameHistory:
     views: list[str] | None = None
 
     def append(self, images: dict[str, np.ndarray]) -> int:
-        """Add the frame of the next step; returns its index t."""
-        if self.views is None:
-            self.views = view_order(list(images))
+        """Add the next step (its frame, or no frame when `images` is empty: a step the env did
+        not render because no window uses it); returns its index t."""
         t = len(self.timestamps)
-        self.timestamps.append(float(np.float32(t / self.fps)))
-        self.frames[t] = np.stack([images[v] for v in self.views])  # [V, H, W, 3]
+        self.timestamps.append(step_timestamp(t, self.fps))
+        if images:
+            if self.views is None:
+                self.views = view_order(list(images))
+            self.frames[t] = np.stack([images[v] for v in self.views])  # [V, H, W, 3]
         keep_from = t - math.ceil(self.lookback_s * self.fps) - 2
         for old in [i for i in self.frames if i < keep_from]:
             del self.frames[old]
@@ -61,7 +63,17 @@ class FrameHistory:
 
     def clip(self, indices: np.ndarray) -> np.ndarray:
         """uint8 [V, T, H, W, 3] of the given step indices."""
+        missing = [int(i) for i in indices if int(i) not in self.frames]
+        if missing:
+            raise RuntimeError(
+                f"frames of steps {missing} were not rendered or kept, but a window needs them"
+            )
         return np.stack([self.frames[int(i)] for i in indices], axis=1)
+
+
+def step_timestamp(t: int, fps: float) -> float:
+    """Timestamp of env step t as a dataset stores it (float32 seconds)."""
+    return float(np.float32(t / fps))
 
 
 def online_features(
@@ -78,7 +90,7 @@ def online_features(
         for enc in encoders:
             out[enc.name] = enc.encode(clip)  # [1, N, d_E]
     if vlm is not None:
-        current = torch.from_numpy(np.ascontiguousarray(history.frames[t][None]))  # [1, V, H, W, 3]
+        current = torch.from_numpy(np.ascontiguousarray(history.clip([t])[:, 0][None]))  # [1, V, H, W, 3]
         out[keys.B_VL_EMBS], out[keys.B_VL_MASK] = vlm.encode(current, [instruction])
     return out
 
@@ -194,8 +206,29 @@ class RunPolicy:
             fps=env.fps, lookback_s=(self.window.num_frames - 1) / self.window.sample_fps
         )
         self.queue: list[np.ndarray] = []
+        self._windows: dict[int, set[int]] = {}  # plan step -> the steps its window reads
         # The sampler's noise is seeded by the rollout seed: a rollout is the same on any worker.
         self.generator = torch.Generator(device=self.device).manual_seed(int(seed))
+
+    def wants_frame(self, t: int) -> bool:
+        """Whether the frame of step t is read by the window of this or a later plan (plans run
+        at steps 0, A, 2A, ...; a window reaches (T - 1) / sample_fps seconds back). The rollout
+        renders only those (same actions: tested): one frame per plan without aux encoders
+        (1 in 8 at A = 8); with 8-frame 4 fps windows 88 % of a 400-step rollout's frames at
+        A = 8, 39 % at A = 5 (steps 12.5 apart line up with fewer plan steps)."""
+        from pvi_pipeline.data.windows import window_frame_indices
+
+        fps, a = self.history.fps, self.action_steps
+        if not self.encoders:  # only the VLM: the current frame of each plan
+            return t % a == 0
+        reach = math.ceil(self.history.lookback_s * fps) + 2
+        for p in range(-(-t // a) * a, t + reach + 1, a):  # plan steps that can reach back to t
+            if p not in self._windows:
+                stamps = np.asarray([step_timestamp(i, fps) for i in range(p + 1)], dtype=np.float32)
+                self._windows[p] = set(window_frame_indices(stamps, p, self.window).tolist())
+            if t in self._windows[p]:
+                return True
+        return False
 
     def act(self, obs: dict) -> np.ndarray:
         t = self.history.append(obs["images"])

@@ -89,8 +89,11 @@ class SimEnv:
         self.episode += 1
         return self.observation()
 
-    def step(self, action) -> dict:
-        """Apply absolute joint targets (gym-aloha convention) for one 20 ms control step."""
+    def step(self, action, render: bool = True) -> dict:
+        """Apply absolute joint targets (gym-aloha convention) for one 20 ms control step.
+
+        render=False leaves the observation's images empty (a policy that will never look at
+        this step's frame; rendering is most of a rollout's time)."""
         action = np.asarray(action, dtype=np.float64).reshape(-1)
         if action.shape != (ACTION_DIM,) or not np.all(np.isfinite(action)):
             raise ValueError(
@@ -102,10 +105,10 @@ class SimEnv:
         mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS)
         self.task.after_step(self.data)
         self.t += 1
-        return self.observation()
+        return self.observation(render)
 
-    def observation(self) -> dict:
-        images = self.renderer.render(self.data) if self.renderer is not None else {}
+    def observation(self, render: bool = True) -> dict:
+        images = self.renderer.render(self.data) if self.renderer is not None and render else {}
         return {"images": images, "state": self.state(), "instruction": self.instruction}
 
     def state(self) -> np.ndarray:
