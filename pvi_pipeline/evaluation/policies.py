@@ -21,6 +21,9 @@ class EvalPolicy(Protocol):
 
     def act(self, obs: dict) -> np.ndarray: ...
 
+    # Optional: `wants_frame(t) -> bool`, False for a step whose frame the policy will never
+    # read; `run_rollout` then does not render it (see `RunPolicy.wants_frame`).
+
 
 class ExpertPolicy:
     """The scripted IK expert of the task (`pvi_pipeline.sim.make_expert`)."""
