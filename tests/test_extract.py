@@ -301,3 +301,14 @@ def test_missing_weights_refused_for_a_real_run(tmp_path, dataset, monkeypatch):
     assert not (tmp_path / "real.zarr").exists()
     with pytest.raises(UserError, match="no checkpoint folder"):
         make_plan(job, identities=True)
+
+
+def test_waiting_for_every_write_gives_the_same_store(tmp_path, dataset, reference, monkeypatch):
+    """With no room for blocks queued behind the I/O thread, each write is waited for at once:
+    the encoder thread stalls, but the store must be the same bytes."""
+    from pvi_pipeline.cache import extraction
+
+    monkeypatch.setattr(extraction, "MAX_PENDING_WRITE_BYTES", 0)
+    out = tmp_path / "sync.zarr"
+    text, failed = run(_job([dataset], out), progress=False)
+    assert failed == 0 and array_digests(out) == reference[1]

@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import time
 import traceback
+from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -370,8 +371,8 @@ def _claim(job: ExtractJob, store: CacheStore, extractor: Extractor, unit: UnitS
 
 
 # Encoded blocks may wait for the I/O thread up to this many bytes: it decodes and preprocesses
-# the next episode (0.4 s for 300 tiny frames) before it gets to them, and a tighter bound
-# stalled the encoders (8 blocks: 11 % of wall time on 300-frame episodes).
+# the next episode (0.4 s for 300 tiny frames) before it gets to them, and a bound of 8 blocks
+# stalled the encoders for about 9 % of the wall time on 300-frame episodes.
 MAX_PENDING_WRITE_BYTES = 1 << 30
 
 
@@ -382,17 +383,16 @@ def _extract(job: ExtractJob, store: CacheStore, extractor: Extractor, c: _Claim
     unit, timings = c.unit, {}
     writer = None
     writes: list[Future] = []
-    pending: dict[int, int] = {}  # id(write future) -> bytes, until known done
+    pending: deque[tuple[Future, int]] = deque()  # (write, bytes) not known to be done, oldest first
 
     def sink(name: str, lo: int, block: np.ndarray) -> None:
         writes.append(extractor.io.submit(writer.write, name, lo, block))
-        pending[id(writes[-1])] = block.nbytes
-        for f in writes:  # bound the bytes waiting in memory (they queue behind the next decode)
-            if sum(pending.values()) <= MAX_PENDING_WRITE_BYTES:
-                break
-            if id(f) in pending:
-                f.result()
-                del pending[id(f)]
+        pending.append((writes[-1], block.nbytes))
+        queued = sum(n for _, n in pending)
+        while queued > MAX_PENDING_WRITE_BYTES:  # bound the bytes waiting in memory
+            done, n = pending.popleft()
+            done.result()
+            queued -= n
 
     try:
         writer = store.unit_writer(unit)  # clears what a killed attempt left
