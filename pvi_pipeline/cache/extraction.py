@@ -473,8 +473,10 @@ def _reason(job: ExtractJob, unit: UnitSpec, err: Exception) -> str:
 #   1 worker  x 2 threads: 95, 27, 5.6, 67  (CPU 10.4-25.9 s: OpenMP threads spin-wait on busy cores)
 #   2 workers x 1 thread : 62, 101, 27, 63  (plus 6-22 s to spawn the workers and load models)
 # One thread per worker had the best median and never collapsed; Dask's nanny forces 1 as well.
-# On an idle machine the reference (zarr_cache_bench.md §5.2) found 1 x 2 threads 1.7x faster
-# than 1 x 1: pass --threads 2 there. Never workers x threads > cores (3x slower, §5.2).
+# Idle machine, after decode and preprocessing moved to the I/O thread (12 episodes x 60 frames):
+# 1 x 1 thread 175 windows/s, 1 x 2 threads 142 (the I/O thread already uses the other core),
+# 2 workers x 1 thread 218 from first claim to last commit, 89 counting the 4.8 s start-up.
+# Never workers x threads > cores (3x slower, zarr_cache_bench.md §5.2).
 DEFAULT_TORCH_THREADS = 1
 
 
