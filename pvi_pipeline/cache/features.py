@@ -19,13 +19,12 @@ import numpy as np
 
 from pvi_pipeline.data.episode import Episode
 from pvi_pipeline.schemas.cache import VLM_FEATURE
-from pvi_pipeline.schemas.keys import VIEWS
+from pvi_pipeline.schemas.keys import view_order
 
 
 def episode_views(episode: Episode) -> list[str]:
-    """Views in the canonical stacking order (schemas.keys.VIEWS first, then any others)."""
-    known = [v for v in VIEWS if v in episode.frames]
-    return known + [v for v in episode.frames if v not in known]
+    """The episode's views in the canonical stacking order (`schemas.keys.view_order`)."""
+    return view_order(episode.frames)
 
 
 def _frames_seen(enc: Any, windows: np.ndarray) -> np.ndarray:

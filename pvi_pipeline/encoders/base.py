@@ -14,7 +14,7 @@ from torch import nn
 
 from pvi_pipeline.encoders.preprocessing import as_uint8_tensor
 from pvi_pipeline.encoders.preprocessing import preprocess as preprocess_frames
-from pvi_pipeline.encoders.spec import EncoderSpec
+from pvi_pipeline.encoders.spec import EncoderSpec, Preprocessing, short_side_for_crop
 from pvi_pipeline.errors import UserError
 
 # model_type (config.json) -> encoder class; filled by FrozenEncoder.__init_subclass__.
@@ -52,6 +52,21 @@ class FrozenEncoder(nn.Module):
     def make_spec(cls, config: dict[str, Any], **fields: Any) -> EncoderSpec:
         """Spec from a config dict alone (no weights)."""
         raise NotImplementedError
+
+    @classmethod
+    def _spec(cls, config: dict[str, Any], crop: int, tubelet_size: int, **fields: Any) -> EncoderSpec:
+        """The spec of a ViT-style encoder: patch tokens of `crop` px frames, V-JEPA2's resize rule."""
+        return EncoderSpec(
+            name=cls.name,
+            model_type=config["model_type"],
+            preprocessing=Preprocessing(short_side=short_side_for_crop(crop), crop=crop),
+            frames=cls.frames,
+            width=int(config["hidden_size"]),
+            patch_size=int(config["patch_size"]),
+            tubelet_size=tubelet_size,
+            config=config,
+            **fields,
+        )
 
     @classmethod
     def load_model(cls, folder: Path, dtype: torch.dtype) -> nn.Module:

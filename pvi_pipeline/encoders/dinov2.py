@@ -21,7 +21,7 @@ from torch import nn
 
 from pvi_pipeline.encoders.base import FrozenEncoder
 from pvi_pipeline.encoders.preprocessing import pool_patch_grid
-from pvi_pipeline.encoders.spec import EncoderSpec, Preprocessing, short_side_for_crop
+from pvi_pipeline.encoders.spec import EncoderSpec
 
 # Crop used for DINOv2 when a config does not say otherwise: the paper's 384.
 PAPER_CROP = 384
@@ -35,18 +35,7 @@ class DINOv2Encoder(FrozenEncoder):
     @classmethod
     def make_spec(cls, config: dict[str, Any], **fields: Any) -> EncoderSpec:
         # `pvi_crop_size` is written by our tiny presets; real checkpoints use the paper's 384.
-        crop = int(config.get("pvi_crop_size", PAPER_CROP))
-        return EncoderSpec(
-            name=cls.name,
-            model_type=config["model_type"],
-            preprocessing=Preprocessing(short_side=short_side_for_crop(crop), crop=crop),
-            frames=cls.frames,
-            width=int(config["hidden_size"]),
-            patch_size=int(config["patch_size"]),
-            tubelet_size=1,
-            config=config,
-            **fields,
-        )
+        return cls._spec(config, int(config.get("pvi_crop_size", PAPER_CROP)), 1, **fields)
 
     @staticmethod
     def _model_class(model_type: str):

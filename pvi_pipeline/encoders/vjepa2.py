@@ -20,7 +20,7 @@ from torch import nn
 
 from pvi_pipeline.encoders.base import FrozenEncoder
 from pvi_pipeline.encoders.preprocessing import pool_patch_grid
-from pvi_pipeline.encoders.spec import EncoderSpec, Preprocessing, short_side_for_crop
+from pvi_pipeline.encoders.spec import EncoderSpec
 from pvi_pipeline.errors import UserError
 
 
@@ -31,18 +31,7 @@ class VJEPA2Encoder(FrozenEncoder):
 
     @classmethod
     def make_spec(cls, config: dict[str, Any], **fields: Any) -> EncoderSpec:
-        crop = int(config["crop_size"])
-        return EncoderSpec(
-            name=cls.name,
-            model_type=config["model_type"],
-            preprocessing=Preprocessing(short_side=short_side_for_crop(crop), crop=crop),
-            frames=cls.frames,
-            width=int(config["hidden_size"]),
-            patch_size=int(config["patch_size"]),
-            tubelet_size=int(config["tubelet_size"]),
-            config=config,
-            **fields,
-        )
+        return cls._spec(config, int(config["crop_size"]), int(config["tubelet_size"]), **fields)
 
     @classmethod
     def check_options(cls, pool: int, last_tubelet_only: bool) -> None:

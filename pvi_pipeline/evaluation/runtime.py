@@ -24,13 +24,7 @@ import torch
 
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas import keys
-from pvi_pipeline.schemas.keys import VIEWS
-
-
-def view_order(views) -> list[str]:
-    """The stacking order of extract (`cache.features.episode_views`): keys.VIEWS, then others."""
-    known = [v for v in VIEWS if v in views]
-    return known + [v for v in views if v not in known]
+from pvi_pipeline.schemas.keys import view_order
 
 
 @dataclass
@@ -54,7 +48,7 @@ class FrameHistory:
         self.timestamps.append(step_timestamp(t, self.fps))
         if images:
             if self.views is None:
-                self.views = view_order(list(images))
+                self.views = view_order(images)
             self.frames[t] = np.stack([images[v] for v in self.views])  # [V, H, W, 3]
         keep_from = t - math.ceil(self.lookback_s * self.fps) - 2
         for old in [i for i in self.frames if i < keep_from]:

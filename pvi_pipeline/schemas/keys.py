@@ -3,6 +3,13 @@
 # Camera views, in the order they are stacked everywhere (the V axis of [B, V, ...] tensors).
 VIEWS: tuple[str, ...] = ("cam_high", "cam_left_wrist", "cam_right_wrist")
 
+
+def view_order(views) -> list[str]:
+    """The order views are stacked in everywhere (extract, eval): VIEWS first, then any others."""
+    views = list(views)
+    return [v for v in VIEWS if v in views] + [v for v in views if v not in VIEWS]
+
+
 # LeRobot dataset feature keys (ALOHA naming, as in lerobot/aloha_* datasets).
 OBS_STATE = "observation.state"
 ACTION = "action"
