@@ -175,6 +175,64 @@ def test_writer_rejects_bad_episodes(tmp_path):
     w.close()
 
 
+ENV_NAMES = ["box.x", "box.y", "button.depth"]
+
+
+def test_environment_state_round_trip_features_and_stats(dataset, tmp_path):
+    root = tmp_path / "env"
+    written = []
+    with LeRobotWriter(root, fps=FPS, views=VIEWS, image_size=SIZE, env_state_names=ENV_NAMES) as w:
+        for e, n in enumerate((12, 9)):
+            frames, state, action = random_episode(n, VIEWS, SIZE, seed=e)
+            env = np.random.default_rng(e).normal(size=(n, 3)).astype(np.float32)
+            w.add_episode(frames, state, action, task="t", env_state=env)
+            written.append(env)
+        with pytest.raises(DatasetError) as err:  # the schema has it: every episode must give it
+            w.add_episode(frames, state, action, task="t")
+        assert err.value.field == "observation.environment_state"
+    info = json.loads((root / "meta/info.json").read_text())
+    assert info["features"]["observation.environment_state"] == {
+        "dtype": "float32", "shape": [3], "names": ENV_NAMES, "fps": FPS
+    }  # fmt: skip
+    stats = json.loads((root / "meta/stats.json").read_text())["observation.environment_state"]
+    assert stats == compute_stats(np.concatenate(written))
+    eps = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet")
+    assert eps.column("stats/observation.environment_state/max").to_pylist()[1] == written[1].max(0).tolist()
+    opened = open_dataset(root)
+    assert opened.env_state_dim == 3 and opened.env_state_names == ENV_NAMES
+    for e, ep in enumerate(iter_episodes(opened)):
+        assert np.array_equal(ep.env_state, written[e])
+    # a dataset without the feature: nothing of it anywhere, episodes read with env_state None
+    plain_root, _ = dataset
+    assert (
+        "observation.environment_state"
+        not in json.loads((plain_root / "meta/info.json").read_text())["features"]
+    )
+    assert open_dataset(plain_root).env_state_dim == 0 and load_episode(plain_root, 0).env_state is None
+    assert "env_state_names" not in json.loads((plain_root / "meta/pvi_writer.json").read_text())
+
+
+def test_environment_state_schema_is_part_of_resume(dataset, tmp_path):
+    root = _copy(dataset, tmp_path)
+    with pytest.raises(UserError, match="different schema"):  # episodes without it cannot gain it
+        LeRobotWriter(root, fps=FPS, views=VIEWS, image_size=SIZE, env_state_names=ENV_NAMES)
+    with LeRobotWriter(root, fps=FPS, views=VIEWS, image_size=SIZE) as w:  # the same schema resumes
+        frames, state, action = random_episode(6, VIEWS, SIZE, seed=5)
+        with pytest.raises(DatasetError, match="no env_state_names"):
+            w.add_episode(frames, state, action, task="t", env_state=np.zeros((6, 3), np.float32))
+        w.add_episode(frames, state, action, task="t", env_state=np.zeros((6, 0), np.float32))
+    assert open_dataset(root).episodes == [0, 1, 2, 3]
+
+
+def test_error_declared_environment_state_missing_from_parquet(tmp_path):
+    root = tmp_path / "env"
+    with LeRobotWriter(root, fps=FPS, views=VIEWS, image_size=SIZE, env_state_names=ENV_NAMES) as w:
+        frames, state, action = random_episode(8, VIEWS, SIZE)
+        w.add_episode(frames, state, action, task="t", env_state=np.zeros((8, 3), np.float32))
+    path = _rewrite_data(root, 0, lambda t: t.drop(["observation.environment_state"]))
+    _expect(root, 0, "observation.environment_state", path)
+
+
 # ---------------------------------------------------------------------------- reader errors
 
 

@@ -55,6 +55,34 @@ def test_shapes_padding_and_sequence():
         head.loss({**batch, "state": torch.zeros(2, 13)})
 
 
+def test_env_state_rides_in_the_padded_state_vector():
+    """Low-dim mode: environment_state is concatenated after the state before padding, so a head
+    with env_state_dim=E computes what a head reading a (state_dim + E)-wide state computes."""
+    batch = make_batch()
+    env = torch.randn(2, 3, generator=torch.Generator().manual_seed(5))
+    low_dim = tiny_head(env_state_dim=3).eval()
+    wide = tiny_head(state_dim=17).eval()  # same seed, same parameter shapes: same weights
+    assert sum(p.numel() for p in low_dim.parameters()) == sum(p.numel() for p in tiny_head().parameters())
+    noise, t = torch.randn(2, 16, 32, generator=torch.Generator().manual_seed(6)), torch.tensor([0.3, 0.8])
+    got, _ = low_dim.loss({**batch, "environment_state": env}, noise=noise, t=t)
+    want, _ = wide.loss({**batch, "state": torch.cat([batch["state"], env], -1)}, noise=noise, t=t)
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="environment_state"):
+        low_dim.loss(batch)  # missing
+    with pytest.raises(ValueError, match=r"state \+\+ environment_state"):
+        low_dim.loss({**batch, "environment_state": env[:, :2]})
+    # a head without env_state_dim ignores the key: bitwise as before
+    plain = tiny_head().eval()
+    torch.testing.assert_close(
+        plain.loss({**batch, "environment_state": env}, noise=noise, t=t)[0],
+        plain.loss(batch, noise=noise, t=t)[0],
+        rtol=0,
+        atol=0,
+    )
+    with pytest.raises(ValueError, match="max_state_dim = 64"):
+        ActionHeadConfig.preset("tiny", env_state_dim=51)
+
+
 def test_time_distribution_range_and_shape():
     cfg = ActionHeadConfig.preset("tiny")
     t = fm.sample_time(

@@ -9,9 +9,10 @@ from typer.testing import CliRunner
 
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.evaluation.config import EvalConfig
-from pvi_pipeline.evaluation.report import build_report
+from pvi_pipeline.evaluation.report import build_report, floor_cell
 from pvi_pipeline.evaluation.runner import run_eval
 from pvi_pipeline.evaluation.wilson import wilson_interval
+from pvi_pipeline.sim.floors import chance_floor
 from pvi_pipeline.stages import eval as eval_stage
 from pvi_pipeline.stages import report as report_stage
 
@@ -68,6 +69,20 @@ def test_report_from_two_eval_dirs(two_evals, tmp_path):
     assert w > 100 and h > 100
     data = json.loads((tmp_path / "report" / "report.json").read_text())
     assert data["expert"]["tasks"]["transfer_cube"]["n"] == 2
+    floor = chance_floor("transfer_cube")
+    assert data["zero"]["tasks"]["transfer_cube"]["chance_floor"]["n"] == floor["rollouts"]
+
+
+def test_report_shows_the_chance_floor_beside_every_task(two_evals, tmp_path):
+    text = build_report(list(two_evals), tmp_path / "report").read_text()
+    assert "| Task | zero (zero) | expert (expert) | chance floor |" in text
+    row = next(line for line in text.splitlines() if line.startswith("| `transfer_cube`"))
+    floor = chance_floor("transfer_cube")
+    lo, hi = wilson_interval(floor["successes"], floor["rollouts"])
+    cell = f"[{100 * lo:.1f}–{100 * hi:.1f}] ({floor['successes']}/{floor['rollouts']})"
+    assert row.rstrip(" |").endswith(cell) and floor_cell("transfer_cube").endswith(cell)
+    assert "Chance floor:" in text
+    assert floor_cell("no_such_task") == "n/a"
 
 
 def test_report_cli_and_errors(two_evals, tmp_path):

@@ -1,12 +1,14 @@
 """sim tasks: registry, strict success checks, scripted experts and bit-exact replay."""
 
+import mujoco
 import numpy as np
 import pytest
 
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.sim import get_task, list_tasks, make_env, make_expert, replay, rollout_expert
 from pvi_pipeline.sim.env import HOME_ACTION
-from pvi_pipeline.sim.tasks.base import Plan
+from pvi_pipeline.sim.tasks import buttons
+from pvi_pipeline.sim.tasks.base import HOLD_STEPS, Plan
 
 TASKS = list_tasks()
 
@@ -69,10 +71,80 @@ def test_press_then_pick_needs_the_press(envs):
 def test_press_then_pick_button_springs_back(envs):
     env = envs["press_then_pick"]
     rollout_expert("press_then_pick", 0, env=env)
-    from pvi_pipeline.sim.tasks import buttons
-
     assert env.task.pressed_at is not None
     assert buttons.depth(env.data, "button") < 0.002  # the end frame does not show the press
+
+
+OTHER_ARM = {"left": "right", "right": "left"}
+
+
+def _press_with(envs, seed: int, plan) -> bool:
+    """Roll the press_button expert out with `plan(task, data)` instead of its own plan."""
+    env = envs["press_button"]
+    task = env.task
+    task.plan = lambda data: plan(task, data)
+    try:
+        return rollout_expert("press_button", seed, env=env)[1]
+    finally:
+        del task.plan  # back to the class's plan
+
+
+@pytest.mark.parametrize("seed", [0, 1])  # button on the left, then on the right
+def test_press_button_expert_press_is_latched_for_the_instructed_arm(envs, seed):
+    env = envs["press_button"]
+    _, ok = rollout_expert("press_button", seed, env=env)
+    side = "left" if env.data.body("button").xpos[0] < 0 else "right"
+    assert ok and env.task.press.arm == side and env.task.press.pressed_at is not None
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_press_button_with_the_wrong_arm_is_not_success(envs, seed):
+    ok = _press_with(envs, seed, lambda task, data: task.press_plan(data, OTHER_ARM[task.instructed_arm()]))
+    env = envs["press_button"]
+    assert buttons.depth(env.data, "button") >= buttons.PRESSED_DEPTH, "the wrong arm should still press"
+    assert env.task.press.pressed_at is None and not ok
+
+
+def test_press_button_with_both_arms_is_not_success(envs):
+    def both(task, data):
+        return Plan(left=task.press_plan(data, "left").left, right=task.press_plan(data, "right").right)
+
+    ok = _press_with(envs, 0, both)
+    assert buttons.depth(envs["press_button"].data, "button") >= buttons.PRESSED_DEPTH and not ok
+
+
+def test_press_button_cap_pushed_in_without_fingers_is_not_success(envs):
+    # The cap goes down with no finger on it (as a wrist or a slap would leave it); the expert's
+    # fingers then land on a cap that is already in. Neither is a press by the instructed arm.
+    env = envs["press_button"]
+    expert = make_expert("press_button", env)
+    obs = env.reset(0)
+    env.data.joint("button_press").qpos[0] = -0.011
+    mujoco.mj_forward(env.model, env.data)
+    assert not env.success()
+    for _ in range(env.max_steps):
+        obs = env.step(expert.act(obs), render=False)
+    assert buttons.depth(env.data, "button") >= buttons.PRESSED_DEPTH
+    assert env.task.press.pressed_at is None and not env.success()
+
+
+def test_end_state_must_hold_before_it_is_success(envs):
+    env = envs["lift_bar"]
+    expert = make_expert("lift_bar", env)
+    obs, held = env.reset(0), []
+    for _ in range(env.max_steps):
+        obs = env.step(expert.act(obs), render=False)
+        held.append((env.task.lifted(env.data), env.success()))
+    first_lifted = next(i for i, (lifted, _) in enumerate(held) if lifted)
+    first_success = next(i for i, (_, ok) in enumerate(held) if ok)
+    assert first_success == first_lifted + HOLD_STEPS - 1
+
+
+def test_diverged_physics_is_never_success(envs):
+    env = envs["lift_bar"]
+    assert rollout_expert("lift_bar", 0, env=env)[1]
+    env.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number = 1  # MuJoCo reset the state mid-episode
+    assert not env.success()
 
 
 def test_expert_for_wrong_env_is_rejected(envs):

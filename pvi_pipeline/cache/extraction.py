@@ -31,8 +31,15 @@ from pydantic import BaseModel, ConfigDict, Field
 from pvi_pipeline.cache.features import PreparedEpisode, encode_prepared, prepare_episode
 from pvi_pipeline.cache.store import CacheStore, LeaseLost, feature_spec_for
 from pvi_pipeline.errors import UserError
-from pvi_pipeline.schemas.cache import VLM_FEATURE, CacheLayout, DatasetRef, ShrinkOptions, UnitSpec
-from pvi_pipeline.schemas.keys import ACTION, OBS_STATE
+from pvi_pipeline.schemas.cache import (
+    ENV_STATE_FEATURE,
+    VLM_FEATURE,
+    CacheLayout,
+    DatasetRef,
+    ShrinkOptions,
+    UnitSpec,
+)
+from pvi_pipeline.schemas.keys import ACTION, OBS_ENV_STATE, OBS_STATE
 
 
 class ExtractJob(BaseModel):
@@ -69,6 +76,7 @@ class Plan:
     # Why an encoder's weights could not be identified (its spec then has identity ""); a plan
     # with any is fine for --dry-run and refused by `prepare_store`.
     unidentified: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # printed by the stage (e.g. a feature left out)
 
 
 @dataclass
@@ -135,6 +143,19 @@ def _spec_dict(spec: Any) -> dict[str, Any]:
     return spec.to_dict()
 
 
+def env_state_dim(infos: list[Any]) -> tuple[int, str]:
+    """(E, note): the width of the `environment_state` the store holds, 0 for none, and why a
+    dataset's environment_state is left out. One store holds one layout: every dataset must have
+    it with the same names."""
+    layouts = {(i.env_state_dim, tuple(i.env_state_names)) for i in infos}
+    if len(layouts) == 1:
+        return layouts.pop()[0], ""
+    if all(e == 0 for e, _ in layouts):
+        return 0, ""
+    have = {str(i.root): i.env_state_names or None for i in infos}
+    return 0, f"{OBS_ENV_STATE} left out of the store: the datasets differ ({have})"
+
+
 def make_plan(job: ExtractJob, num_views: int | None = None, identities: bool | None = None) -> Plan:
     """Units (one per episode per dataset), layout and feature shapes; builds no model.
 
@@ -181,6 +202,9 @@ def make_plan(job: ExtractJob, num_views: int | None = None, identities: bool | 
         ("task_index", (), "int64"),
     ):
         features[name] = feature_spec_for(name, shape, dt, "data")
+    env_dim, env_note = env_state_dim(infos)
+    if env_dim:  # a new small array only here: stores of other datasets keep their fingerprint
+        features[ENV_STATE_FEATURE] = feature_spec_for(ENV_STATE_FEATURE, (env_dim,), "float32", "data")
 
     units = []
     for d, info in enumerate(infos):
@@ -211,11 +235,12 @@ def make_plan(job: ExtractJob, num_views: int | None = None, identities: bool | 
         compress=job.compress,
         features=features,
     )
-    return Plan(layout, units, infos, unidentified)
+    return Plan(layout, units, infos, unidentified, [env_note] if env_note else [])
 
 
-def dataset_stats(infos: list[Any]) -> dict[str, dict[str, list[float]]]:
-    """Normalization stats of state and action over every frame of every dataset.
+def dataset_stats(infos: list[Any], env_state: bool = False) -> dict[str, dict[str, list[float]]]:
+    """Normalization stats of state and action (and with `env_state`, environment_state) over
+    every frame of every dataset.
 
     Computed by the coordinator from the parquet rows (no video decoded) before workers start,
     so they are fixed in the root attributes. Episodes with NaN/inf rows are left out (their
@@ -226,14 +251,15 @@ def dataset_stats(infos: list[Any]) -> dict[str, dict[str, list[float]]]:
 
     from pvi_pipeline.data.stats import compute_stats
 
-    parts: dict[str, list[np.ndarray]] = {OBS_STATE: [], ACTION: []}
+    columns = [OBS_STATE, ACTION] + ([OBS_ENV_STATE] if env_state else [])
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in columns}
     for info in infos:
         wanted = set(info.episodes)
         for path in sorted((Path(info.root) / "data").rglob("*.parquet")):
-            table = pq.read_table(path, columns=[OBS_STATE, ACTION, "episode_index"])
+            table = pq.read_table(path, columns=[*parts, "episode_index"])
             eps = table.column("episode_index").to_numpy()
             cols = {}
-            for key in (OBS_STATE, ACTION):
+            for key in parts:
                 flat = pc.list_flatten(table.column(key)).to_numpy(zero_copy_only=False)
                 cols[key] = flat.reshape(table.num_rows, -1).astype(np.float64)
             for ep in np.unique(eps):
@@ -245,10 +271,8 @@ def dataset_stats(infos: list[Any]) -> dict[str, dict[str, list[float]]]:
                         parts[k].append(cols[k][rows])
     if not parts[OBS_STATE]:
         raise UserError(f"extract: no episode with finite state/action in {[str(i.root) for i in infos]}")
-    return {
-        "state": compute_stats(np.concatenate(parts[OBS_STATE])),
-        "action": compute_stats(np.concatenate(parts[ACTION])),
-    }
+    names = {OBS_STATE: "state", ACTION: "action", OBS_ENV_STATE: ENV_STATE_FEATURE}
+    return {names[k]: compute_stats(np.concatenate(v)) for k, v in parts.items()}
 
 
 def prepare_store(job: ExtractJob, plan: Plan, overwrite: bool = False) -> CacheStore:
@@ -262,7 +286,7 @@ def prepare_store(job: ExtractJob, plan: Plan, overwrite: bool = False) -> Cache
         store = CacheStore.open(path, lease_timeout_s=job.lease_timeout_s)
         store._check_fingerprint(plan.layout.fingerprint())
         return store
-    stats = dataset_stats(plan.infos)
+    stats = dataset_stats(plan.infos, env_state=ENV_STATE_FEATURE in plan.layout.features)
     return CacheStore.create(
         path, plan.layout, stats, plan.units, overwrite=overwrite, lease_timeout_s=job.lease_timeout_s
     )
@@ -323,13 +347,22 @@ class Extractor:
                     f"{[want.shape[-1], want.logical_dtype]}; use the settings the store was made with"
                 )
 
+        self.features = set(store.layout.features)
         # One I/O thread per worker: decodes and preprocesses the next episode and writes chunk
         # files while this thread runs the model forwards. Both cores stay busy: decode, file
         # I/O and the few large preprocessing ops run with the GIL released.
         self.io = ThreadPoolExecutor(1, thread_name_prefix="extract-io")
 
     def prepare(self, episode) -> PreparedEpisode:
-        return prepare_episode(episode, self.encoders, self.vlm, self.window, self.job.anchor_stride)
+        prepared = prepare_episode(episode, self.encoders, self.vlm, self.window, self.job.anchor_stride)
+        # environment_state goes in iff the store holds it (a store of mixed datasets does not)
+        if ENV_STATE_FEATURE not in self.features:
+            prepared.small.pop(ENV_STATE_FEATURE, None)
+        elif ENV_STATE_FEATURE not in prepared.small:
+            from pvi_pipeline.data.lerobot import DatasetError
+
+            raise DatasetError(episode.source, episode.index, OBS_ENV_STATE, "missing; the store holds it")
+        return prepared
 
     def encode(self, prepared: PreparedEpisode, timings: dict[str, float] | None = None, sink=None):
         return encode_prepared(

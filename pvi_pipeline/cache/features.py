@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 
 from pvi_pipeline.data.episode import Episode
-from pvi_pipeline.schemas.cache import VLM_FEATURE
-from pvi_pipeline.schemas.keys import view_order
+from pvi_pipeline.schemas.cache import ENV_STATE_FEATURE, VLM_FEATURE
+from pvi_pipeline.schemas.keys import OBS_ENV_STATE, view_order
 
 
 def episode_views(episode: Episode) -> list[str]:
@@ -115,7 +115,14 @@ def _check_episode(episode: Episode) -> None:
             raise DatasetError(
                 where, episode.index, f"observation.images.{view}", f"{len(frames)} frames for {n} states"
             )
-    for field, x in (("observation.state", episode.state), ("action", episode.action)):
+    if episode.env_state is not None and len(episode.env_state) != n:
+        raise DatasetError(
+            where, episode.index, OBS_ENV_STATE, f"{len(episode.env_state)} rows for {n} states"
+        )
+    vectors = [("observation.state", episode.state), ("action", episode.action)]
+    if episode.env_state is not None:
+        vectors.append((OBS_ENV_STATE, episode.env_state))
+    for field, x in vectors:
         bad = ~np.isfinite(x)
         if bad.any():
             frame = int(np.argwhere(bad)[0][0])
@@ -145,7 +152,7 @@ class PreparedEpisode:
     anchor: np.ndarray  # [n] anchor frames
     frames: _PreprocessedEpisode  # the encoders' preprocessed frames
     vlm_pixels: Any | None  # float [n, V, 3, s, s]: the VLM's preprocessed anchor frames
-    small: dict[str, np.ndarray]  # state, action, action_mask, episode/frame/task_index
+    small: dict[str, np.ndarray]  # state, action, action_mask, episode/frame/task_index (+ environment_state)
     prepare_s: float = 0.0
 
 
@@ -181,6 +188,8 @@ def prepare_episode(
         "frame_index": anchor,
         "task_index": np.full(n, episode.task_index, dtype=np.int64),
     }
+    if episode.env_state is not None:  # the object poses at the anchor frame, raw like state
+        small[ENV_STATE_FEATURE] = np.ascontiguousarray(episode.env_state[anchor], dtype=np.float32)
     frames = _PreprocessedEpisode(encoders, per_view, windows)
     return PreparedEpisode(episode, anchor, frames, vlm_pixels, small, time.perf_counter() - start)
 
@@ -262,6 +271,7 @@ def extract_episode_features(
         vl_embs       [n, S, D]     VLM embeddings of the anchor frame + instruction (if vlm)
         vl_mask       [n, S] bool
         state         [n, S_dim] float32 (raw; the loader normalizes with the cache stats)
+        environment_state [n, E] float32 (raw), only when the episode has `env_state`
         action        [n, horizon, A] float32, action_mask [n, horizon] bool
         episode_index, frame_index, task_index  [n] int64
     With `sink`, the large outputs (encoder tokens, vl_embs) are handed to

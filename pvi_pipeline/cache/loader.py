@@ -31,7 +31,7 @@ import numpy as np
 from pvi_pipeline.cache.store import CacheStore
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas import keys
-from pvi_pipeline.schemas.cache import VLM_FEATURE
+from pvi_pipeline.schemas.cache import ENV_STATE_FEATURE, VLM_FEATURE
 
 MIX_BLOCK = 4096  # stream positions per seeded mixture draw
 
@@ -46,14 +46,36 @@ def to_torch(array: np.ndarray, logical_dtype: str):
     return torch.from_numpy(array)
 
 
+def check_env_state(stores: list[CacheStore], why: str = "low-dim mode (--env-state)") -> int:
+    """Width E of the caches' `environment_state` (low-dim mode). UserError when a cache has none
+    or two caches of a mixture have different widths; `why` says who needs it."""
+    for s in stores:
+        if not s.env_state_dim:
+            raise UserError(
+                f"{s.path}: {why} reads the per-sample field '{ENV_STATE_FEATURE}' (the dataset's "
+                f"{keys.OBS_ENV_STATE}), but this cache has none; extract it from demos that record "
+                "it (pvi-pipeline demos writes it for every task with objects)"
+            )
+    first = stores[0]
+    for s in stores[1:]:
+        if s.env_state_dim != first.env_state_dim:
+            raise UserError(
+                f"{s.path}: '{ENV_STATE_FEATURE}' has {s.env_state_dim} dims, {first.path}'s has "
+                f"{first.env_state_dim}; caches trained together in low-dim mode need the same objects"
+            )
+    return first.env_state_dim
+
+
 class _Source:
     """One cache: small features in RAM, lazily opened large-feature arrays."""
 
-    def __init__(self, path: str | Path, index: int, aux: list[str], with_vlm: bool):
+    def __init__(self, path: str | Path, index: int, aux: list[str], with_vlm: bool, env_state: bool = False):
         from pvi_pipeline.data.stats import normalize
 
         self.store = CacheStore.open(path)
         self.index = index
+        if env_state:
+            check_env_state([self.store])
         feats = self.store.layout.features
         missing = [a for a in aux if a not in feats or feats[a].source != "encoder"]
         if missing:
@@ -79,6 +101,8 @@ class _Source:
         small = ["state", "action", "action_mask", "vl_mask", "episode_index", "frame_index", "task_index"]
         if not with_vlm:
             small.remove("vl_mask")
+        if env_state:
+            small.append(ENV_STATE_FEATURE)
         per_unit = {u: self.store.read_unit(u, small) for u in self.units}
         ram = {}
         for name in small:
@@ -88,6 +112,9 @@ class _Source:
             ram[name] = full[offsets[self.sample_unit] + self.sample_row]
         ram["state"] = normalize(ram["state"], self.store.stats["state"]).astype(np.float32)
         ram["action"] = normalize(ram["action"], self.store.stats["action"]).astype(np.float32)
+        if env_state:  # the same min-max convention as state, with the cache's own stats
+            stats = self.store.stats[ENV_STATE_FEATURE]
+            ram[ENV_STATE_FEATURE] = normalize(ram[ENV_STATE_FEATURE], stats).astype(np.float32)
         self.ram = ram
         self.logical = {n: feats[n].logical_dtype for n in self.large}
         self._arrays: dict[tuple[str, int], Any] = {}
@@ -113,8 +140,11 @@ class CacheLoader:
     rank, world_size: data-parallel sharding (disjoint batches per rank)
     num_workers: reader threads for the per-sample large-feature reads; prefetch: batches ahead
     embodiment_id: value of batch[B_EMBODIMENT] (one robot per cache set)
+    env_state:  low-dim mode: also yield B_ENV_STATE (every cache must hold environment_state,
+                all of the same width)
 
     Batch (torch tensors): state [B, S] f32, action [B, H, A] f32 (both normalized to [-1, 1]),
+    with env_state environment_state [B, E] f32 (normalized the same way),
     action_mask [B, H] bool, vl_embs [B, S_vl, D], vl_mask [B, S_vl] bool,
     aux {name: [B, N, d_E]} (bf16 caches give bf16 tensors), embodiment_id / task_index /
     episode_index / frame_index [B] long.
@@ -134,6 +164,7 @@ class CacheLoader:
         num_workers: int = 2,
         prefetch: int = 2,
         embodiment_id: int = 0,
+        env_state: bool = False,
     ):
         if isinstance(paths, (str, Path)):
             paths = [paths]
@@ -143,9 +174,12 @@ class CacheLoader:
             raise UserError(f"CacheLoader: rank {rank} is outside world_size {world_size}")
         if batch_size < 1:
             raise UserError(f"CacheLoader: batch_size must be >= 1, got {batch_size}")
-        self.sources = [_Source(p, i, list(aux), with_vlm) for i, p in enumerate(paths)]
+        self.sources = [_Source(p, i, list(aux), with_vlm, env_state) for i, p in enumerate(paths)]
+        if env_state:
+            check_env_state([s.store for s in self.sources])
         self.aux = list(aux)
         self.with_vlm = with_vlm
+        self.env_state = env_state
         self.batch_size = batch_size
         self.seed = int(seed)
         self.rank = rank
@@ -272,6 +306,8 @@ class CacheLoader:
         out.setdefault(keys.B_AUX, {})
         if self.with_vlm:
             out[keys.B_VL_MASK] = torch.from_numpy(small("vl_mask"))
+        if self.env_state:
+            out[keys.B_ENV_STATE] = torch.from_numpy(small(ENV_STATE_FEATURE))
         return out
 
     @property

@@ -29,7 +29,7 @@ import numpy as np
 
 from pvi_pipeline.cache.ledger import LEDGER_DIR, Lease, Ledger
 from pvi_pipeline.errors import UserError
-from pvi_pipeline.schemas.cache import SCHEMA_VERSION, CacheLayout, FeatureSpec, UnitSpec
+from pvi_pipeline.schemas.cache import ENV_STATE_FEATURE, SCHEMA_VERSION, CacheLayout, FeatureSpec, UnitSpec
 
 MANIFEST = "manifest.parquet"
 BF16_NAN_BITS = 0x7FC0
@@ -67,8 +67,9 @@ class CacheStore:
     """An opened store. Use `CacheStore.create(...)` (coordinator) or `CacheStore.open(path)`.
 
     Attributes: `.path`, `.layout` (CacheLayout), `.fingerprint`, `.encoders` (name -> spec dict),
-    `.vlm`, `.window` (spec dict), `.stats` ({"state": {...}, "action": {...}}),
-    `.features` ({name: (shape, logical dtype)}), `.ledger`.
+    `.vlm`, `.window` (spec dict), `.stats` ({"state": {...}, "action": {...}}, plus
+    "environment_state" when the store holds it), `.features` ({name: (shape, logical dtype)}),
+    `.env_state_dim` (E, 0 for none), `.ledger`.
     """
 
     def __init__(self, path: Path, attrs: dict[str, Any], lease_timeout_s: float = 600.0):
@@ -170,6 +171,13 @@ class CacheStore:
     @property
     def features(self) -> dict[str, tuple[tuple[int, ...], str]]:
         return {n: (tuple(f.shape), f.logical_dtype) for n, f in self.layout.features.items()}
+
+    @property
+    def env_state_dim(self) -> int:
+        """Width E of the per-sample `environment_state`; 0 when the store has none (older stores,
+        datasets without `observation.environment_state`)."""
+        spec = self.layout.features.get(ENV_STATE_FEATURE)
+        return int(spec.shape[0]) if spec is not None else 0
 
     def units(self) -> list[UnitSpec]:
         return [UnitSpec.model_validate(u) for u in self.ledger.units()]

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from pvi_pipeline.cache.store import CacheStore, feature_spec_for
-from pvi_pipeline.schemas.cache import CacheLayout, DatasetRef, UnitSpec
+from pvi_pipeline.schemas.cache import ENV_STATE_FEATURE, CacheLayout, DatasetRef, UnitSpec
 from pvi_pipeline.schemas.keys import ACTION_DIM, ACTION_HORIZON, STATE_DIM
 
 
@@ -18,8 +18,10 @@ def synthetic_layout(
     num_episodes: int = 4,
     identity: str = "synthetic",
     compress: bool = False,
+    env_state_dim: int = 0,
 ) -> CacheLayout:
-    """aux: encoder name -> ((N, d_E), logical dtype); vlm: ((S, D), logical dtype)."""
+    """aux: encoder name -> ((N, d_E), logical dtype); vlm: ((S, D), logical dtype);
+    env_state_dim > 0 adds the optional `environment_state` [E] array."""
     aux = aux if aux is not None else {"vjepa2": ((12, 8), "bfloat16")}
     features = {n: feature_spec_for(n, shape, dt, "encoder") for n, (shape, dt) in aux.items()}
     (s, d), vdt = vlm
@@ -33,6 +35,8 @@ def synthetic_layout(
         "frame_index": ((), "int64"),
         "task_index": ((), "int64"),
     }
+    if env_state_dim:
+        small[ENV_STATE_FEATURE] = ((env_state_dim,), "float32")
     for n, (shape, dt) in small.items():
         features[n] = feature_spec_for(n, shape, dt, "data")
     return CacheLayout(
@@ -79,6 +83,9 @@ def synthetic_arrays(layout: CacheLayout, unit: UnitSpec, seed: int = 0) -> dict
     out["episode_index"] = np.full(n, unit.episode_index, dtype=np.int64)
     out["frame_index"] = np.arange(n, dtype=np.int64)
     out["task_index"] = np.zeros(n, dtype=np.int64)
+    if ENV_STATE_FEATURE in layout.features:  # drawn last: the other arrays stay as they were
+        out[ENV_STATE_FEATURE] = rng.uniform(-1, 3, (n, *layout.features[ENV_STATE_FEATURE].shape))
+        out[ENV_STATE_FEATURE] = out[ENV_STATE_FEATURE].astype(np.float32)
     return out
 
 
@@ -92,6 +99,9 @@ def make_synthetic_store(
         "state": {"min": [-2.0] * STATE_DIM, "max": [2.0] * STATE_DIM},
         "action": {"min": [-2.0] * ACTION_DIM, "max": [2.0] * ACTION_DIM},
     }
+    env = layout.features.get(ENV_STATE_FEATURE)
+    if env is not None:
+        stats[ENV_STATE_FEATURE] = {"min": [-1.0] * env.shape[0], "max": [3.0] * env.shape[0]}
     store = CacheStore.create(path, layout, stats, units)
     for u in units:
         store.write_unit(u, synthetic_arrays(layout, u, seed))

@@ -15,6 +15,8 @@ class Episode:
     state:     float32 [T_ep, S]
     action:    float32 [T_ep, A]  (absolute joint targets commanded at each frame)
     timestamp: float32 [T_ep] seconds from the episode start (exact multiples of 1/fps)
+    env_state: float32 [T_ep, E] `observation.environment_state` (object poses), or None when
+               the dataset has no such feature
     """
 
     index: int
@@ -26,6 +28,7 @@ class Episode:
     timestamp: np.ndarray
     task_index: int = 0
     source: str = ""  # dataset folder the episode came from, for error messages
+    env_state: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.state.shape[0])

@@ -22,7 +22,7 @@ from pvi_pipeline.data import lerobot_format as fmt
 from pvi_pipeline.data.episode import Episode
 from pvi_pipeline.data.lerobot_format import DatasetError
 from pvi_pipeline.data.video import VideoError, read_video
-from pvi_pipeline.schemas.keys import ACTION, IMAGE_PREFIX, OBS_STATE
+from pvi_pipeline.schemas.keys import ACTION, IMAGE_PREFIX, OBS_ENV_STATE, OBS_STATE
 
 # LeRobot's default tolerance between a row's timestamp and its video frame's.
 TOLERANCE_S = 1e-4
@@ -78,6 +78,21 @@ class DatasetInfo:
     @property
     def lengths(self) -> dict[int, int]:
         return {i: loc.length for i, loc in self.locations.items()}
+
+    @property
+    def env_state_dim(self) -> int:
+        """Width E of `observation.environment_state`; 0 when the dataset has none."""
+        return _feature_dim(self.features, OBS_ENV_STATE)
+
+    @property
+    def env_state_names(self) -> list[str]:
+        """One name per environment_state dimension (as info.json lists them), or []."""
+        names = self.features.get(OBS_ENV_STATE, {}).get("names")
+        return [str(n) for n in names] if isinstance(names, list) else []
+
+
+def _feature_dim(features: dict, key: str) -> int:
+    return int(features.get(key, {}).get("shape", [0])[0])
 
 
 # ---------------------------------------------------------------------------- open
@@ -292,8 +307,8 @@ def load_episode(
     """Load one episode: rows from its parquet, every view's frames decoded once (one pass each).
 
     Checks: columns present, lengths (rows vs metadata vs frames, state vs action), finite
-    state/action, strictly increasing timestamps, each frame's video time within `tolerance_s`
-    of its row's timestamp.
+    state/action (and environment_state when info.json declares it), strictly increasing
+    timestamps, each frame's video time within `tolerance_s` of its row's timestamp.
     """
     info = open_dataset(path)
     if episode_index not in info.locations:
@@ -309,10 +324,13 @@ def load_episode(
     if n != loc.length:
         raise DatasetError(dpath, ep, "length", f"{n} rows but episode metadata says length {loc.length}")
 
-    state_dim = int(info.features.get(OBS_STATE, {}).get("shape", [0])[0])
-    action_dim = int(info.features.get(ACTION, {}).get("shape", [0])[0])
-    state = _vector(table, OBS_STATE, state_dim, dpath, ep)
-    action = _vector(table, ACTION, action_dim, dpath, ep)
+    state = _vector(table, OBS_STATE, _feature_dim(info.features, OBS_STATE), dpath, ep)
+    action = _vector(table, ACTION, _feature_dim(info.features, ACTION), dpath, ep)
+    env_state = None
+    if OBS_ENV_STATE in info.features:  # optional (low-dim mode); checked like state when declared
+        if OBS_ENV_STATE not in table.column_names:
+            raise DatasetError(dpath, ep, OBS_ENV_STATE, "in info.json features but not in the data parquet")
+        env_state = _vector(table, OBS_ENV_STATE, info.env_state_dim, dpath, ep)
     if len(state) != len(action):  # unreachable with one table; kept for clarity of the contract
         raise DatasetError(dpath, ep, ACTION, f"{len(action)} actions for {len(state)} states")
     timestamp = table.column("timestamp").to_numpy().astype(np.float32)
@@ -365,6 +383,7 @@ def load_episode(
         timestamp=timestamp,
         task_index=task_index,
         source=str(info.root),
+        env_state=env_state,
     )
 
 

@@ -36,7 +36,7 @@ from pvi_pipeline.data.lerobot_format import DatasetError
 from pvi_pipeline.data.stats import compute_stats, image_stats, merge_image_stats
 from pvi_pipeline.data.video import VideoSpec, write_video
 from pvi_pipeline.errors import UserError
-from pvi_pipeline.schemas.keys import ACTION, OBS_STATE, image_key
+from pvi_pipeline.schemas.keys import ACTION, OBS_ENV_STATE, OBS_STATE, image_key
 
 
 @dataclass
@@ -53,8 +53,23 @@ class DatasetSchema:
     action_names: list[str] | None = None
     robot_type: str = "aloha_mujoco"
     video: VideoSpec = field(default_factory=VideoSpec)
+    # `observation.environment_state` (object poses, low-dim mode): one name per dimension;
+    # empty = the dataset has no such feature.
+    env_state_names: list[str] = field(default_factory=list)
+
+    @property
+    def env_state_dim(self) -> int:
+        return len(self.env_state_names)
+
+    def vector_features(self) -> dict[str, int]:
+        """The float vector features of every frame, key -> width (environment_state if any)."""
+        env = {OBS_ENV_STATE: self.env_state_dim} if self.env_state_dim else {}
+        return {OBS_STATE: self.state_dim} | env | {ACTION: self.action_dim}
 
     def to_dict(self) -> dict:
+        # env_state_names only when present: a schema saved before the feature existed still
+        # equals its reloaded self, so those datasets resume.
+        env = {"env_state_names": list(self.env_state_names)} if self.env_state_names else {}
         return {
             "fps": self.fps,
             "views": list(self.views),
@@ -65,13 +80,14 @@ class DatasetSchema:
             "action_names": self.action_names,
             "robot_type": self.robot_type,
             "video": self.video.to_dict(),
-        }
+        } | env
 
     @classmethod
     def from_dict(cls, d: dict) -> DatasetSchema:
         d = dict(d)
         d["image_size"] = tuple(d["image_size"])
         d["video"] = VideoSpec(**d["video"])
+        d["env_state_names"] = list(d.get("env_state_names") or [])
         return cls(**d)
 
 
@@ -186,7 +202,13 @@ class LeRobotWriter:
         return tasks
 
     # ---------------------------------------------------------------- one episode
-    def _check_episode(self, frames: dict[str, np.ndarray], state: np.ndarray, action: np.ndarray) -> int:
+    def _check_episode(
+        self,
+        frames: dict[str, np.ndarray],
+        state: np.ndarray,
+        action: np.ndarray,
+        env_state: np.ndarray | None = None,
+    ) -> int:
         ep = self.num_episodes
         n = len(state)
         s = self.schema
@@ -204,8 +226,15 @@ class LeRobotWriter:
                 ACTION,
                 f"expected [{n}, {s.action_dim}] (as many rows as state), got {action.shape}",
             )
-        for name, arr in ((OBS_STATE, state), (ACTION, action)):
-            if not np.isfinite(arr).all():
+        e = s.env_state_dim
+        if env_state is not None and not e:
+            raise DatasetError(where, ep, OBS_ENV_STATE, "given, but the schema has no env_state_names")
+        if e and (env_state is None or env_state.shape != (n, e)):
+            got = None if env_state is None else env_state.shape
+            raise DatasetError(where, ep, OBS_ENV_STATE, f"expected [{n}, {e}] (env_state_names), got {got}")
+        vectors = ((OBS_STATE, state), (ACTION, action), (OBS_ENV_STATE, env_state))
+        for name, arr in vectors:
+            if arr is not None and not np.isfinite(arr).all():
                 raise DatasetError(where, ep, name, "contains NaN or inf")
         for view, fr in frames.items():
             want = (n, *s.image_size, 3)
@@ -223,15 +252,24 @@ class LeRobotWriter:
         task: str,
         seed: int | None = None,
         extra: dict | None = None,
+        env_state: np.ndarray | None = None,
     ) -> int:
         """Write and commit one episode; returns its episode index.
 
-        frames: view -> uint8 [T, H, W, 3]; state float32 [T, S]; action float32 [T, A].
-        seed and extra (JSON-able) are kept in the commit record and in `meta/pvi_seeds.json`.
+        frames: view -> uint8 [T, H, W, 3]; state float32 [T, S]; action float32 [T, A];
+        env_state float32 [T, E] (`observation.environment_state`), given iff the schema has
+        env_state_names. seed and extra (JSON-able) are kept in the commit record and in
+        `meta/pvi_seeds.json`.
         """
         state = np.asarray(state, dtype=np.float32)
         action = np.asarray(action, dtype=np.float32)
-        n = self._check_episode(frames, state, action)
+        if env_state is not None:
+            env_state = np.asarray(env_state, dtype=np.float32)
+            if env_state.ndim == 2 and env_state.shape[1] == 0:  # [T, 0]: a task without objects
+                env_state = None
+        n = self._check_episode(frames, state, action, env_state)
+        vectors = {OBS_STATE: state, OBS_ENV_STATE: env_state, ACTION: action}
+        vectors = {k: vectors[k] for k in self.schema.vector_features()}
         ep = self.num_episodes
         chunk, file = fmt.chunk_file(ep)
         start = self._records[-1]["dataset_to_index"] if self._records else 0
@@ -257,8 +295,7 @@ class LeRobotWriter:
         frame_index = np.arange(n, dtype=np.int64)
         table = pa.table(
             {
-                OBS_STATE: fmt.vector_array(state, self.schema.state_dim),
-                ACTION: fmt.vector_array(action, self.schema.action_dim),
+                **{k: fmt.vector_array(v, v.shape[1]) for k, v in vectors.items()},
                 "timestamp": pa.array((frame_index / fps).astype(np.float32)),
                 "frame_index": pa.array(frame_index),
                 "episode_index": pa.array(np.full(n, ep, dtype=np.int64)),
@@ -280,7 +317,7 @@ class LeRobotWriter:
             "dataset_from_index": start,
             "dataset_to_index": start + n,
             "videos": videos,
-            "stats": {OBS_STATE: compute_stats(state), ACTION: compute_stats(action)},
+            "stats": {k: compute_stats(v) for k, v in vectors.items()},
         }
         # The commit record goes last: an episode exists only once it is here.
         fmt.write_json_atomic(self.root / fmt.COMMITS_DIR / f"episode_{ep:06d}.json", record)
@@ -295,6 +332,12 @@ class LeRobotWriter:
             OBS_STATE: {"dtype": "float32", "shape": [s.state_dim], "names": s.state_names},
             ACTION: {"dtype": "float32", "shape": [s.action_dim], "names": s.action_names},
         }
+        if s.env_state_dim:
+            feats[OBS_ENV_STATE] = {
+                "dtype": "float32",
+                "shape": [s.env_state_dim],
+                "names": list(s.env_state_names),
+            }
         for view in s.views:
             feats[image_key(view)] = {
                 "dtype": "video",
@@ -341,7 +384,7 @@ class LeRobotWriter:
                 cols[f"videos/{key}/{col}"] = [r["videos"][key][col] for r in recs]
         cols["meta/episodes/chunk_index"] = [0] * len(recs)
         cols["meta/episodes/file_index"] = [0] * len(recs)
-        for feat in (OBS_STATE, ACTION):
+        for feat in self.schema.vector_features():
             for stat in ("min", "max", "mean", "std", "count", "q01", "q99"):
                 cols[f"stats/{feat}/{stat}"] = [r["stats"][feat][stat] for r in recs]
         cols["pvi/seed"] = [r["seed"] for r in recs]
@@ -355,12 +398,13 @@ class LeRobotWriter:
         return pa.table({c: pa.array(v, types.get(c)) for c, v in cols.items()})
 
     def _aggregate_stats(self) -> dict:
-        """Exact state/action stats over every committed frame; image stats merged per episode."""
+        """Exact state/action (and environment_state) stats over every committed frame; image
+        stats merged per episode."""
         stats: dict[str, dict] = {}
-        parts: dict[str, list[np.ndarray]] = {OBS_STATE: [], ACTION: []}
+        parts: dict[str, list[np.ndarray]] = {k: [] for k in self.schema.vector_features()}
         for rec in self._records:
             path = self.root / fmt.DATA_PATH_V30.format(**rec["data"])
-            table = pq.read_table(path, columns=[OBS_STATE, ACTION])
+            table = pq.read_table(path, columns=list(parts))
             for name in parts:
                 col = table.column(name).combine_chunks()
                 parts[name].append(col.values.to_numpy().reshape(len(col), -1))

@@ -28,8 +28,8 @@ class EvalConfig(BaseModel):
     )
     tasks: list[str] = Field(min_length=1, description="sim task names (pvi_pipeline.sim.list_tasks())")
     run: str | None = Field(None, description="trained run directory (checkpoint + its base)")
-    policy: Literal["run", "expert", "zero", "random"] = Field(
-        "run", description="'run' evaluates --run; expert/zero/random are sanity policies"
+    policy: Literal["run", "expert", "zero", "random", "jitter"] = Field(
+        "run", description="'run' evaluates --run; expert/zero/random/jitter are sanity policies"
     )
     episodes: int = Field(10, ge=1, description="rollouts per task")
     seed: int = Field(0, ge=0, description="eval seed; rollout i uses seed EVAL_SEED_BASE + seed + i")
@@ -50,7 +50,7 @@ class EvalConfig(BaseModel):
     @model_validator(mode="after")
     def _check(self) -> EvalConfig:
         if self.policy == "run" and not self.run:
-            raise ValueError("give --run RUN_DIR, or --policy expert|zero|random for a sanity policy")
+            raise ValueError("give --run RUN_DIR, or --policy expert|zero|random|jitter for a sanity policy")
         if self.policy != "run" and self.run:
             raise ValueError(f"--run and --policy {self.policy} are exclusive")
         if len(set(self.tasks)) != len(self.tasks):

@@ -1,4 +1,4 @@
-"""The policy protocol of the eval loop, and the sanity policies (expert, zero, random).
+"""The policy protocol of the eval loop, and the sanity policies (expert, zero, random, jitter).
 
 Every policy, trained or not, goes through the same `rollout.run_rollout` loop:
 `reset(env, task, seed)` once per rollout, then `act(obs) -> float32[14]` once per env step.
@@ -73,4 +73,38 @@ class RandomPolicy:
         return action
 
 
-SANITY_POLICIES = {"expert": ExpertPolicy, "zero": ZeroPolicy, "random": RandomPolicy}
+class JitterPolicy:
+    """Jerky random joint targets: hold HOME_ACTION + Gaussian noise (grippers uniform in [0, 1])
+    for a random 5-25 steps, then jump to a new one. Reaches much more of the workspace near the
+    objects than `random`, so it is the harder chance floor; seeded by the rollout seed."""
+
+    name = "jitter"
+    needs_images = False
+    noise_rad = 0.4
+    hold_steps = (5, 25)
+
+    def reset(self, env, task, seed: int) -> None:
+        self._rng = np.random.default_rng(seed)
+        self._left = 0  # steps the current target is still held
+
+    def act(self, obs: dict) -> np.ndarray:
+        if self._left == 0:
+            self._target = self._new_target()
+            self._left = int(self._rng.integers(self.hold_steps[0], self.hold_steps[1] + 1))
+        self._left -= 1
+        return self._target.copy()
+
+    def _new_target(self) -> np.ndarray:
+        from pvi_pipeline.sim.env import HOME_ACTION
+
+        target = HOME_ACTION + self._rng.normal(0.0, self.noise_rad, ACTION_DIM)
+        target[[6, 13]] = self._rng.uniform(0.0, 1.0, 2)
+        return target.astype(np.float32)
+
+
+SANITY_POLICIES = {
+    "expert": ExpertPolicy,
+    "zero": ZeroPolicy,
+    "random": RandomPolicy,
+    "jitter": JitterPolicy,
+}

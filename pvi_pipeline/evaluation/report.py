@@ -4,9 +4,10 @@
 
 Writes `report.md` with (1) a per-task success table, methods side by side, in the shape of the
 paper's Table 1 (average success and Δ vs the baseline in percentage points), each cell with its
-Wilson 95 % interval so small differences are not over-read; (2) the parameter breakdown of each
-run; (3) links to `success.png` (bars with Wilson error bars) and `loss.png` (each run's
-metrics.jsonl). Each column is labelled by its eval folder's name.
+Wilson 95 % interval so small differences are not over-read, and a last column with each task's
+chance floor (how often zero/random/jitter policies "succeed", `pvi_pipeline.sim.floors`); (2) the
+parameter breakdown of each run; (3) links to `success.png` (bars with Wilson error bars) and
+`loss.png` (each run's metrics.jsonl). Each column is labelled by its eval folder's name.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from pvi_pipeline.evaluation.rollouts import read_rollouts
 from pvi_pipeline.evaluation.wilson import wilson_interval
 
 UNSEEN_MARK = "†"
+FLOOR_COLUMN = "chance floor"
 
 
 @dataclass
@@ -87,11 +89,12 @@ def _fmt_delta(x: float) -> str:
 
 
 def success_table(evals: list[EvalSummary], baseline: str) -> str:
-    """Markdown: one row per task, one column per eval; average and Δ vs baseline rows (pp)."""
+    """Markdown: one row per task, one column per eval and the chance floor; average and Δ vs
+    baseline rows (pp)."""
     base = next(e for e in evals if e.label == baseline)
     tasks = list(dict.fromkeys(t for e in evals for t in e.tasks))
-    header = "| Task | " + " | ".join(f"{e.label} ({e.method})" for e in evals) + " |"
-    lines = [header, "|" + "---|" * (len(evals) + 1)]
+    header = "| Task | " + " | ".join(f"{e.label} ({e.method})" for e in evals) + f" | {FLOOR_COLUMN} |"
+    lines = [header, "|" + "---|" * (len(evals) + 2)]
     for task in tasks:
         cells = []
         for e in evals:
@@ -105,11 +108,36 @@ def success_table(evals: list[EvalSummary], baseline: str) -> str:
             # Bold the best (ties included, as the paper does) unless every method ties.
             value = f"**{r.pc:.1f}**" if r.pc == max(rates) and min(rates) < max(rates) else f"{r.pc:.1f}"
             cells.append(f"{value} [{lo:.0f}–{hi:.0f}] ({r.successes}/{r.n}){mark}")
-        lines.append(f"| `{task}` | " + " | ".join(cells) + " |")
-    lines.append("| **Average success** | " + " | ".join(_fmt_pc(e.average) for e in evals) + " |")
+        lines.append(f"| `{task}` | " + " | ".join([*cells, floor_cell(task)]) + " |")
+    lines.append("| **Average success** | " + " | ".join([*(_fmt_pc(e.average) for e in evals), "–"]) + " |")
     deltas = ["–" if e is base else _fmt_delta(e.average - base.average) for e in evals]
-    lines.append(f"| Δ vs. {base.label} (pp) | " + " | ".join(deltas) + " |")
+    lines.append(f"| Δ vs. {base.label} (pp) | " + " | ".join([*deltas, "–"]) + " |")
     return "\n".join(lines)
+
+
+def task_floor(task: str) -> dict | None:
+    """The task's measured chance floor (`pvi_pipeline.sim.floors`), None if never measured."""
+    from pvi_pipeline.sim.floors import chance_floor
+
+    return chance_floor(task)
+
+
+def floor_cell(task: str) -> str:
+    """The floor in the table's cell style; one decimal on the bounds, the floor is near 0."""
+    entry = task_floor(task)
+    if entry is None:
+        return "n/a"
+    successes, n = entry["successes"], entry["rollouts"]
+    lo, hi = wilson_interval(successes, n)
+    return f"{100 * successes / n:.1f} [{100 * lo:.1f}–{100 * hi:.1f}] ({successes}/{n})"
+
+
+def _floor_json(task: str) -> dict | None:
+    entry = task_floor(task)
+    if entry is None:
+        return None
+    lo, hi = wilson_interval(entry["successes"], entry["rollouts"])
+    return {"successes": entry["successes"], "n": entry["rollouts"], "ci95": (100 * lo, 100 * hi)}
 
 
 def param_table(evals: list[EvalSummary]) -> str:
@@ -273,7 +301,9 @@ def build_report(eval_dirs: list[str | Path], out: str | Path, baseline: str | N
         f"Success rates (%) per task over {', '.join(map(str, n))} rollouts each, with Wilson 95 % intervals "
         f"[lo–hi] and successes/rollouts. Bold: best per task. {UNSEEN_MARK}: a task the run never trained on. "
         f"Δ: average success minus the baseline's ({baseline}), in percentage points; overlapping intervals "
-        "mean a difference is within noise.",
+        f"mean a difference is within noise. {FLOOR_COLUMN.capitalize()}: how often policies that do not try "
+        "(zero, random and jittering joint targets, pooled) score a success on the task, with its Wilson 95 % "
+        "interval; a success rate is evidence of skill only well above it.",
         "",
         success_table(evals, baseline),
         "",
@@ -310,6 +340,7 @@ def build_report(eval_dirs: list[str | Path], out: str | Path, baseline: str | N
                             "pc_success": r.pc,
                             "ci95": r.ci95,
                             "in_training_tasks": r.in_training_tasks,
+                            "chance_floor": _floor_json(t),
                         }
                         for t, r in e.tasks.items()
                     },

@@ -148,6 +148,7 @@ class RunPolicy:
     """A trained run as an `EvalPolicy` (see `policies.py`)."""
 
     needs_images = True
+    env_state_dim = 0  # low-dim runs (set by from_run): also feed obs["environment_state"]
 
     def __init__(
         self,
@@ -183,7 +184,7 @@ class RunPolicy:
         recorded_in = f"run {run_dir} ({Path(run_dir) / CONFIG_FILE}, from training cache {run.fingerprint})"
         encoders = [_load_encoder_from_spec(run.encoders[name], device, recorded_in) for name in aux]
         vlm = _load_vlm_from_spec(run.vlm, device, recorded_in) if run.vlm else None
-        return cls(
+        policy = cls(
             run.policy,
             run.stats,
             WindowSpec.from_dict(run.window),
@@ -194,6 +195,8 @@ class RunPolicy:
             name=Path(run_dir).name,
             device=device,
         )
+        policy.env_state_dim = int(run.config["head"].get("env_state_dim", 0))
+        return policy
 
     def reset(self, env, task, seed: int) -> None:
         self.history = FrameHistory(
@@ -244,6 +247,15 @@ class RunPolicy:
         if self.vlm is not None:
             batch[keys.B_VL_EMBS] = feats[keys.B_VL_EMBS].to(self.device)
             batch[keys.B_VL_MASK] = feats[keys.B_VL_MASK].to(self.device)
+        if self.env_state_dim:  # low-dim mode: the object poses, normalized as training saw them
+            env = np.asarray(obs["environment_state"], dtype=np.float32)[None]  # [1, E]
+            if env.shape[1] != self.env_state_dim:
+                raise UserError(
+                    f"run {self.name} was trained on environment_state of {self.env_state_dim} dims, "
+                    f"this task's env gives {env.shape[1]}; evaluate it on the task it was trained on"
+                )
+            env = normalize(env, self.stats["environment_state"]).astype(np.float32)
+            batch[keys.B_ENV_STATE] = torch.as_tensor(env, device=self.device)
         return batch
 
     @torch.no_grad()

@@ -6,7 +6,7 @@
     actions = head.sample(batch, steps=4)      # [B, H, action_dim]
 
 Data flow (reference §1-2): vl_embs [B, S, 2048] -> vlln -> vl_self_attention -> DiT cross-attention
-K/V. state [B, 14] -> pad 64 -> state_encoder -> 1 token; noisy actions [B, 16, 32] + bucket tau ->
+K/V. state [B, 14] (low-dim mode: ++ environment_state [B, E]) -> pad 64 -> state_encoder -> 1 token; noisy actions [B, 16, 32] + bucket tau ->
 action_encoder (+ position_embedding) -> 16 tokens; DiT input = [state, future tokens, actions]
 [B, 49, 1536]; DiT output [B, 49, 1024] -> action_decoder -> last 16 tokens = velocity [B, 16, 32].
 """
@@ -79,8 +79,9 @@ class FlowMatchingActionHead(nn.Module):
 
     # ---- inputs -------------------------------------------------------------------------------
     def pad_state(self, state: Tensor) -> Tensor:
-        """state [B, S] -> [B, 1, max_state_dim] (zero-padded; longer states truncated, as N1.5)."""
-        _check_width("state", state, self.cfg.state_dim, ndim=2)
+        """state [B, S (+ E)] -> [B, 1, max_state_dim] (zero-padded; longer states truncated, as N1.5)."""
+        name = "state" if not self.cfg.env_state_dim else "state ++ environment_state"
+        _check_width(name, state, self.cfg.state_dim + self.cfg.env_state_dim, ndim=2)
         state = state[:, : self.cfg.max_state_dim]
         return F.pad(state, (0, self.cfg.max_state_dim - state.shape[-1]))[:, None]
 
@@ -136,6 +137,12 @@ class FlowMatchingActionHead(nn.Module):
         dtype = self.future_tokens.weight.dtype
         vl_embs = batch[keys.B_VL_EMBS].to(dtype)
         _check_width("vl_embs", vl_embs, self.cfg.backbone_embedding_dim, ndim=3)
+        if self.cfg.env_state_dim:  # low-dim mode: the object poses ride in the state token
+            if keys.B_ENV_STATE not in batch:
+                raise ValueError(
+                    f"the head has env_state_dim={self.cfg.env_state_dim}: batch[{keys.B_ENV_STATE!r}] is missing"
+                )
+            state = torch.cat([state, batch[keys.B_ENV_STATE].to(state.device, state.dtype)], dim=-1)
         vl_mask = batch.get(keys.B_VL_MASK) if self.cfg.use_vl_mask else None
         if vl_mask is not None:
             vl_mask = vl_mask.to(device=device, dtype=torch.bool)

@@ -26,6 +26,11 @@ class ActionHeadConfig:
     max_num_embodiments: int = 32
     # Embodiment slot used when a batch has no embodiment_id (N1.5's `new_embodiment` tag is slot 31).
     default_embodiment_id: int = 0
+    # Low-dim mode: width E of batch['environment_state'] (object poses), concatenated after the
+    # robot state inside the same padded state vector, so state_dim + env_state_dim must fit
+    # max_state_dim. 0: the head reads no environment state. Adds no parameter (the state
+    # encoder always reads max_state_dim inputs), so N1.5 weights load either way.
+    env_state_dim: int = 0
 
     # Widths. input_embedding_dim must equal the DiT inner width (heads x head_dim).
     hidden_size: int = 1024  # DiT output width = action-decoder input width
@@ -84,6 +89,12 @@ class ActionHeadConfig:
             raise ValueError(
                 f"ActionHeadConfig: state_dim/action_dim ({self.state_dim}/{self.action_dim}) exceed "
                 f"max_state_dim/max_action_dim ({self.max_state_dim}/{self.max_action_dim})"
+            )
+        if self.env_state_dim < 0 or self.state_dim + self.env_state_dim > self.max_state_dim:
+            raise ValueError(
+                f"ActionHeadConfig: state_dim + env_state_dim ({self.state_dim} + {self.env_state_dim}) "
+                f"must lie in [state_dim, max_state_dim = {self.max_state_dim}]: the environment state "
+                "shares the padded state vector"
             )
         if self.action_horizon > self.max_seq_len:
             raise ValueError("ActionHeadConfig: action_horizon exceeds max_seq_len")

@@ -30,6 +30,9 @@ SMALL_FEATURES = (
     "task_index",
 )
 VLM_FEATURE = "vl_embs"
+# Optional small array: the dataset's `observation.environment_state` [E] at the anchor frame
+# (low-dim mode). Only stores of datasets that have it hold it (an older store simply has none).
+ENV_STATE_FEATURE = "environment_state"
 
 
 class _Strict(BaseModel):

@@ -43,6 +43,8 @@ class TrainConfig(_Strict):
     lr: float = 1e-4
     preset: str = "tiny"
     seed: int = 0
+    # Low-dim mode (`train --env-state`): for the base run; its fine-tunes inherit it.
+    env_state: bool = False
 
 
 class RunConfig(_Strict):

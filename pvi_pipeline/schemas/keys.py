@@ -12,6 +12,8 @@ def view_order(views) -> list[str]:
 
 # LeRobot dataset feature keys (ALOHA naming, as in lerobot/aloha_* datasets).
 OBS_STATE = "observation.state"
+# Object poses (low-dim / privileged mode, LeRobot's key); optional in a dataset.
+OBS_ENV_STATE = "observation.environment_state"
 ACTION = "action"
 IMAGE_PREFIX = "observation.images."
 
@@ -28,6 +30,7 @@ ACTION_HORIZON = 16
 
 # Training-batch keys (what the cache reader yields and the models consume).
 B_STATE = "state"  # [B, STATE_DIM] float32, normalized
+B_ENV_STATE = "environment_state"  # [B, E] float32, normalized (only in low-dim runs)
 B_ACTION = "action"  # [B, H, ACTION_DIM] float32, normalized
 B_ACTION_MASK = "action_mask"  # [B, H] bool, False where the chunk ran past the episode end
 B_VL_EMBS = "vl_embs"  # [B, S, D] VLM token embeddings

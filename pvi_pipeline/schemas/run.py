@@ -63,6 +63,11 @@ class TrainConfig(_Strict):
     task_weights: list[float] | None = Field(
         None, description="Sampling weight per cache (mixture); default: proportional to size."
     )
+    env_state: bool = Field(
+        False,
+        description="Low-dim mode: also condition on the cache's observation.environment_state (object "
+        "poses), fed with the robot state. A fine-tune inherits it from its base run.",
+    )
     zero_init: bool = Field(True, description="Zero-init the projector and injectors (ablation: False).")
     freeze_projector: bool = Field(False, description="Freeze the aux projector (ablation: True).")
     dropout: float | None = Field(None, ge=0, lt=1, description="Override the preset's dropout (N1.5: 0.2).")
@@ -123,6 +128,8 @@ class RunRecord(_Strict):
     vlm: dict  # VLM spec of the cache
     encoders: dict[str, dict]  # encoder specs used for aux, from the cache
     window: dict  # window spec of the cache
-    stats: dict  # {"state": {...}, "action": {...}} normalization stats of the (first) cache
+    stats: (
+        dict  # {"state": {...}, "action": {...}} (+ "environment_state" in low-dim mode) of the (first) cache
+    )
     world_size: int = 1
     torch_threads: int | None = None  # resolved CPU thread count (None: a record from before it was kept)

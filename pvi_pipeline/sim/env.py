@@ -2,7 +2,8 @@
 normalized grippers) on our own MjSpec-built scene, with no process-wide state.
 
     env = make_env("transfer_cube", image_size=(240, 320), render=True)
-    obs = env.reset(seed=0)     # {"images": {view: uint8[H, W, 3]}, "state": float32[14], "instruction": str}
+    obs = env.reset(seed=0)     # {"images": {view: uint8[H, W, 3]}, "state": float32[14],
+                                #  "environment_state": float32[E] (object poses), "instruction": str}
     obs = env.step(action)      # action float32[14]
     env.success()
 """
@@ -109,7 +110,12 @@ class SimEnv:
 
     def observation(self, render: bool = True) -> dict:
         images = self.renderer.render(self.data) if self.renderer is not None and render else {}
-        return {"images": images, "state": self.state(), "instruction": self.instruction}
+        return {
+            "images": images,
+            "state": self.state(),
+            "environment_state": self.task.environment_state(self.data),
+            "instruction": self.instruction,
+        }
 
     def state(self) -> np.ndarray:
         return qpos_to_state(self.data.qpos)

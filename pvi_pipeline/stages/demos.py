@@ -9,6 +9,11 @@ bit-exactly) and recorded. Failed seeds are skipped. Several tasks go into **one
 dataset** (LeRobot stores `task_index` per frame and the instruction text in `meta/tasks.parquet`),
 task after task, in the order given.
 
+Each frame also records `observation.environment_state` (the task's object poses, named by
+`Task.environment_state_names`; robomimic's low-dim observations), when the dataset's tasks share
+one layout of it: a single-task dataset always, a mix of tasks with different objects never (one
+LeRobot feature has one shape), and a task without objects writes none.
+
 Written under OUT: the dataset itself (`meta/`, `data/`, `videos/`), `meta/pvi_seeds.json`
 (episode -> sim task, seed, so eval can avoid training seeds), `demos_config.json` (the resolved
 config), and with `--preview` `preview/` (PNG of every camera's first and middle frame and a
@@ -88,23 +93,48 @@ def _check_resume(cfg: DemosConfig) -> None:
         )
 
 
-def _record(env, seed: int, actions) -> tuple[dict, object, object, bool]:
-    """Replay `actions` from reset(seed) with rendering; frames/state are those seen before each action."""
+def env_state_names(cfg: DemosConfig) -> list[str]:
+    """The dataset's `observation.environment_state` names: the tasks' own when they all share
+    them, else [] (no feature). A dataset recorded before the feature existed is continued
+    without it; one recorded with other names is refused (its episodes could not be mixed)."""
+    from pvi_pipeline.data.lerobot_format import COMMITS_DIR, WRITER_FILE
+    from pvi_pipeline.sim.tasks import make_task
+
+    layouts = {tuple(make_task(t).environment_state_names()) for t in cfg.tasks}
+    names = list(layouts.pop()) if len(layouts) == 1 else []
+    out = Path(cfg.out)
+    schema = out / WRITER_FILE
+    if not schema.is_file() or not any((out / COMMITS_DIR).glob("episode_*.json")):
+        return names
+    saved = json.loads(schema.read_text()).get("env_state_names") or []
+    if saved and saved != names:
+        raise UserError(
+            f"{schema}: existing dataset records observation.environment_state {saved}; "
+            f"tasks {cfg.tasks} give {names or 'none (their objects differ)'}; use another --out"
+        )
+    return saved
+
+
+def _record(env, seed: int, actions) -> tuple[dict, object, object, object, bool]:
+    """Replay `actions` from reset(seed) with rendering; frames/state/environment_state are those
+    seen before each action."""
     import numpy as np
 
     from pvi_pipeline.sim import replay
 
     frames: dict[str, list] = {}
-    states = []
+    states, env_states = [], []
 
     def keep(obs, action):
         for view, img in obs["images"].items():
             frames.setdefault(view, []).append(img)
         states.append(obs["state"])
+        env_states.append(obs["environment_state"])
 
     ok = replay(env, seed, actions, on_step=keep)
     stacked = {v: np.stack(f) for v, f in frames.items()}
-    return stacked, np.stack(states).astype(np.float32), np.asarray(actions, np.float32), ok
+    state, env_state = (np.stack(x).astype(np.float32) for x in (states, env_states))
+    return stacked, state, env_state, np.asarray(actions, np.float32), ok
 
 
 def run(cfg: DemosConfig) -> Path:
@@ -117,11 +147,16 @@ def run(cfg: DemosConfig) -> Path:
 
     out = Path(cfg.out)
     _check_resume(cfg)
+    env_names = env_state_names(cfg)
     out.mkdir(parents=True, exist_ok=True)
     (out / CONFIG_FILE).write_text(json.dumps(cfg.model_dump(), indent=2))
 
     with LeRobotWriter(
-        out, fps=int(SimEnv.fps), views=list(VIEWS), image_size=tuple(cfg.image_size)
+        out,
+        fps=int(SimEnv.fps),
+        views=list(VIEWS),
+        image_size=tuple(cfg.image_size),
+        env_state_names=env_names,
     ) as writer:
         done = {t: [r for r in writer.records if r["extra"].get("sim_task") == t] for t in cfg.tasks}
         bar = tqdm(
@@ -156,12 +191,18 @@ def run(cfg: DemosConfig) -> Path:
                         failed += 1
                         bar.set_postfix(task=task, failed=failed)
                         continue
-                    frames, state, action, replay_ok = _record(render_env, seed, actions)
+                    frames, state, env_state, action, replay_ok = _record(render_env, seed, actions)
                     if not replay_ok:  # replay is meant to be bit-exact; never store a failed demo
                         failed += 1
                         continue
                     writer.add_episode(
-                        frames, state, action, task=spec.instruction, seed=seed, extra={"sim_task": task}
+                        frames,
+                        state,
+                        action,
+                        task=spec.instruction,
+                        seed=seed,
+                        extra={"sim_task": task},
+                        env_state=env_state if env_names else None,
                     )
                     kept += 1
                     bar.update(1)

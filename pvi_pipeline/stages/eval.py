@@ -2,6 +2,7 @@
 
     pvi-pipeline eval --run runs/pvi --task transfer_cube,insertion --episodes 50 --seed 0 --out evals/pvi
     pvi-pipeline eval --policy expert --task transfer_cube --episodes 10 --out evals/expert --workers 2
+    pvi-pipeline eval --policy jitter --task press_button --episodes 100 --out evals/jitter
     pvi-pipeline eval --run runs/pvi --task transfer_cube --out evals/pvi --scheduler tcp://10.0.0.1:8786
 
 Writes OUT/eval_config.json, OUT/rollouts.parquet (task, seed, success, steps, time_s, ... one row
@@ -37,7 +38,7 @@ def command(
     ),
     run: Path = typer.Option(None, "--run", help="Trained run directory (`pvi-pipeline train --out`)."),
     policy: str = typer.Option(
-        None, "--policy", help="Sanity policy instead of --run: expert, zero or random."
+        None, "--policy", help="Sanity policy instead of --run: expert, zero, random or jitter."
     ),
     episodes: int = typer.Option(10, "--episodes", help="Rollouts per task."),
     seed: int = typer.Option(
@@ -58,7 +59,7 @@ def command(
     ),
     device: str = typer.Option("cpu", "--device", help="Torch device of the policy."),
 ) -> None:
-    """Evaluate a run (or the expert / zero / random sanity policy) in closed loop."""
+    """Evaluate a run (or the expert / zero / random / jitter sanity policy) in closed loop."""
     from pydantic import ValidationError
 
     from pvi_pipeline.evaluation.config import DEFAULT_ACTION_STEPS, EvalConfig

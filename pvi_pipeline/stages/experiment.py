@@ -122,18 +122,9 @@ def plan_experiment(cfg: ExperimentConfig, root: Path, scheduler: str | None = N
         )
 
     def train_flags(tc) -> list[str]:
-        return [
-            "--steps",
-            str(tc.steps),
-            "--batch-size",
-            str(tc.batch_size),
-            "--lr",
-            str(tc.lr),
-            "--preset",
-            tc.preset,
-            "--seed",
-            str(tc.seed),
-        ]
+        flags = ["--steps", str(tc.steps), "--batch-size", str(tc.batch_size), "--lr", str(tc.lr)]
+        flags += ["--preset", tc.preset, "--seed", str(tc.seed)]
+        return flags + (["--env-state"] if tc.env_state else [])
 
     def base_for(cache: Path) -> Path:
         run = root / "runs" / f"base-{_hash(str(cache), cfg.base.key())}"

@@ -130,11 +130,12 @@ def run(
         raise UserError(f"--workers must be >= 1, got {workers}")
     # A dry run plans from configs alone: it never hashes (possibly multi-GB) weights.
     plan = ex.make_plan(job, identities=False if dry_run else None)
+    notes = "".join(f"note: {n}\n" for n in plan.notes)
     if dry_run:
-        return plan_text(plan.layout, plan.units, samples_per_s), 0
+        return notes + plan_text(plan.layout, plan.units, samples_per_s), 0
     store = ex.prepare_store(job, plan, overwrite=overwrite)
     if not ex.pending_units(store):  # loads no model, decodes nothing
-        return already_complete(store), 0
+        return notes + already_complete(store), 0
     write_json_atomic(Path(job.out) / "extract.json", job.model_dump(mode="json"))
     start = time.perf_counter()
     if scheduler is not None:
@@ -145,7 +146,8 @@ def run(
         results = ex.run_local(job, store, progress)
     store.rebuild_manifest()
     store.sweep_litter()
-    return ex.summarize(store, results, time.perf_counter() - start)
+    text, failed = ex.summarize(store, results, time.perf_counter() - start)
+    return notes + text, failed
 
 
 def already_complete(store) -> str:

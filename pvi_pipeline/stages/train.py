@@ -3,6 +3,7 @@
     pvi-pipeline train --cache caches/demo --method base --out runs/base --steps 2000
     pvi-pipeline train --cache caches/demo --method pvi --init runs/base --aux vjepa2 --out runs/pvi
     pvi-pipeline train ... --out runs/pvi --resume             # continue from the last checkpoint
+    pvi-pipeline train --cache caches/demo --method base --env-state --out runs/lowdim   # + object poses
     torchrun --nproc-per-node 2 -m pvi_pipeline train ...      # data parallel (gloo CPU / NCCL GPU)
 
 Writes `runs/NAME/` (config.json, checkpoints/<step>/, metrics.jsonl, loss.png). Re-running with
@@ -50,6 +51,11 @@ def command(
     task_weights: list[float] = typer.Option(
         None, "--task-weights", help="Sampling weight per --cache, in the same order (repeatable)."
     ),
+    env_state: bool = typer.Option(
+        False,
+        "--env-state",
+        help="low-dim mode: also condition on the cache's observation.environment_state (object poses)",
+    ),
     no_zero_init: bool = typer.Option(
         False, "--no-zero-init", help="Ablation: random-init projector/injectors."
     ),
@@ -91,6 +97,7 @@ def command(
             log_every=log_every,
             seed=seed,
             task_weights=list(task_weights) if task_weights else None,
+            env_state=env_state,
             zero_init=not no_zero_init,
             freeze_projector=freeze_projector,
             dropout=dropout,

@@ -60,6 +60,7 @@ class LoadedRun:
     policy:      eval mode; `policy.sample(batch, steps)` -> [B, horizon, action_dim] (normalized)
     config:      the run's config.json as a dict
     stats:       {"state": {...}, "action": {...}} normalization stats of the training cache
+                 (+ "environment_state" for a low-dim run, head config env_state_dim > 0)
     fingerprint: fingerprint of the (first) training cache
     window:      window spec dict (frames, sample fps, action horizon)
     encoders:    encoder spec dicts for the aux features the policy consumes, by name

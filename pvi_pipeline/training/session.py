@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from pvi_pipeline.errors import UserError
+from pvi_pipeline.schemas.cache import ENV_STATE_FEATURE
 from pvi_pipeline.schemas.run import AUX_METHODS, BaseRef, CacheRef, RunRecord, TrainConfig
 from pvi_pipeline.training import distributed
 from pvi_pipeline.training.checkpoint import last_checkpoint, require_checkpoint
@@ -212,6 +213,45 @@ def _resolve_groot_base(init: Path, cfg: TrainConfig, vlm_width: int, window: di
     return ref, head_cfg, tensors
 
 
+def _cache_env_state(stores, head_cfg: dict, why: str = "low-dim mode (--env-state)") -> int:
+    """E of the caches' environment_state, checked to fit the head's padded state vector."""
+    from pvi_pipeline.cache.loader import check_env_state
+
+    env_dim = check_env_state(stores, why)
+    state_dim, limit = int(head_cfg["state_dim"]), int(head_cfg["max_state_dim"])
+    if state_dim + env_dim > limit:
+        raise UserError(
+            f"{stores[0].path}: robot state ({state_dim}) + '{ENV_STATE_FEATURE}' ({env_dim}) = "
+            f"{state_dim + env_dim} inputs, more than the action head's max_state_dim {limit} "
+            "(they share its padded state vector); record fewer objects"
+        )
+    return env_dim
+
+
+def _resolve_env_state(cfg: TrainConfig, stores, base: BaseRef, head_cfg: dict) -> dict:
+    """The head config with the low-dim mode settled. A base run sets it with --env-state; a
+    fine-tune of a base run reads what its base read; N1.5 weights take it from --env-state (it
+    adds no parameter)."""
+    if base.kind in ("scratch", "groot"):
+        env_dim = _cache_env_state(stores, head_cfg) if cfg.env_state else 0
+        return head_cfg | {"env_state_dim": env_dim}
+    base_dim = int(head_cfg.get("env_state_dim", 0))
+    if cfg.env_state and not base_dim:
+        raise UserError(
+            f"--env-state: base run {base.path} was trained without environment_state, and a fine-tune "
+            "reads what its base read; train the base with --env-state"
+        )
+    if base_dim:
+        why = f"base run {base.path} (trained in low-dim mode, inherited by its fine-tunes)"
+        env_dim = _cache_env_state(stores, head_cfg, why)
+        if env_dim != base_dim:
+            raise UserError(
+                f"{stores[0].path}: '{ENV_STATE_FEATURE}' has {env_dim} dims, base run {base.path} "
+                f"was trained on {base_dim}; fine-tune on caches of the same task objects"
+            )
+    return head_cfg
+
+
 def prepare(cfg: TrainConfig, world_size: int = 1) -> Prepared:
     """All checks and the resolved record; touches nothing on disk."""
     stores = _open_caches(cfg)
@@ -220,6 +260,10 @@ def prepare(cfg: TrainConfig, world_size: int = 1) -> Prepared:
     vlm_width = int(first.features["vl_embs"][0][-1])  # [S, D]
     head_cfg = make_head_config(cfg.preset, vlm_width, cfg.dropout)
     base_ref, head_cfg, base_tensors = _resolve_base(cfg, first.vlm, vlm_width, first.window, head_cfg)
+    head_cfg = _resolve_env_state(cfg, stores, base_ref, head_cfg)
+    # The run keeps the stats of what it reads: environment_state only in low-dim mode.
+    low_dim = bool(head_cfg.get("env_state_dim", 0))
+    stats = {k: v for k, v in first.stats.items() if k != ENV_STATE_FEATURE or low_dim}
     if cfg.batch_size % world_size:
         raise UserError(f"--batch-size {cfg.batch_size} does not split over {world_size} ranks evenly")
     record = RunRecord(
@@ -232,7 +276,7 @@ def prepare(cfg: TrainConfig, world_size: int = 1) -> Prepared:
         vlm=first.vlm,
         encoders={a: first.encoders[a] for a in aux},
         window=first.window,
-        stats=first.stats,
+        stats=stats,
         world_size=world_size,
     )
     return Prepared(record, base_tensors)
@@ -344,6 +388,7 @@ def make_loader(cfg: TrainConfig, record: RunRecord, info: distributed.DistInfo,
         rank=info.rank,
         world_size=info.world_size,
         weights=cfg.task_weights,
+        env_state=bool(record.head.get("env_state_dim", 0)),
     )
     return BackgroundBatches(loader) if background else loader
 

@@ -13,6 +13,11 @@ from pvi_pipeline.sim.scene import ARMS, TABLE_GEOM, finger_geoms
 
 # Gripper action convention (gym-aloha): normalized finger position, 0 = closed, 1 = open.
 OPEN, CLOSED = 1.0, 0.0
+# A geom this close to another is on it: resting and gripping contacts flicker on and off between
+# control steps at ~0 mm, the distance does not.
+ON_GEOM = 0.001
+# Control steps (50 Hz) an end state must hold before it counts as success.
+HOLD_STEPS = 10
 # World-frame TCP orientations (wxyz). Identity = the home orientation of both TCP sites.
 IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 
@@ -78,6 +83,11 @@ class Task:
     # Expert option: push the big joints' targets past their friction deadband (tasks whose
     # last moves are small, e.g. placing one cube on another).
     friction_compensation: bool = False
+    # What `environment_state` reports (LeRobot's `observation.environment_state`): the pose
+    # (xyz + wxyz) of each free body, and each button's housing xy and cap depth. Object poses
+    # only: hidden latches ("was pressed") stay out, so the low-dim mode sees what a camera could.
+    env_bodies: tuple[str, ...] = ()
+    env_buttons: tuple[str, ...] = ()
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
@@ -121,6 +131,19 @@ class Task:
     def success(self, data: mujoco.MjData) -> bool:
         raise NotImplementedError
 
+    def environment_state_names(self) -> list[str]:
+        """One name per `environment_state` dimension, e.g. `box.x`, `button.depth`."""
+        names = [f"{b}.{c}" for b in self.env_bodies for c in ("x", "y", "z", "qw", "qx", "qy", "qz")]
+        return names + [f"{b}.{c}" for b in self.env_buttons for c in ("x", "y", "depth")]
+
+    def environment_state(self, data: mujoco.MjData) -> np.ndarray:
+        """float32 [E]: the objects' current poses, in `environment_state_names` order."""
+        from pvi_pipeline.sim.tasks import buttons
+
+        parts = [np.concatenate([data.body(b).xpos, data.body(b).xquat]) for b in self.env_bodies]
+        parts += [np.array([*data.body(b).xpos[:2], buttons.depth(data, b)]) for b in self.env_buttons]
+        return np.concatenate(parts).astype(np.float32) if parts else np.zeros(0, np.float32)
+
     def plan(self, data: mujoco.MjData) -> Plan:
         """The scripted expert's waypoints, from the privileged state right after reset."""
         raise NotImplementedError
@@ -155,6 +178,41 @@ class Task:
                 names.append(name)
         return names
 
+    def arm_geoms(self, arm: str) -> list[str]:
+        """Every geom of one arm."""
+        return [n for n in self.robot_geoms() if n.startswith(f"vx300s_{arm}/")]
+
+    def grasped(self, data, names, arm: str) -> bool:
+        """Both fingers of `arm` are on the object (within ON_GEOM): pinched, not merely brushed by
+        one finger."""
+        return all(self.near(data, [finger], names, ON_GEOM) for finger in fingers(arm))
+
+    def near(self, data, names_a, names_b, within: float) -> bool:
+        """True if any geom in names_a is within `within` m of any geom in names_b. Contacts
+        flicker on and off while one geom rests on another; the distance does not."""
+        return any(
+            mujoco.mj_geomDistance(self.model, data, self.geom_id(a), self.geom_id(b), within, None) < within
+            for a in names_a
+            for b in names_b
+        )
+
+
+def diverged(data: mujoco.MjData) -> bool:
+    """The physics blew up during this episode: MuJoCo reset the whole state mid-episode (objects
+    jump back to their model poses), so nothing after it is an achievement."""
+    return data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
+
+
+class Streak:
+    """Consecutive control steps a condition has held. A flung object that brushes the fingers
+    for a frame, or a slap that dips a button, holds for a step or two; a grasp or press lasts."""
+
+    def __init__(self):
+        self.steps = 0
+
+    def update(self, holds: bool) -> None:
+        self.steps = self.steps + 1 if holds else 0
+
 
 def fingers(arm: str) -> tuple[str, str]:
     return finger_geoms(arm)
@@ -163,14 +221,18 @@ def fingers(arm: str) -> tuple[str, str]:
 __all__ = [
     "ARMS",
     "CLOSED",
+    "HOLD_STEPS",
     "IDENTITY",
+    "ON_GEOM",
     "OPEN",
     "PICK_QUAT",
     "Plan",
+    "Streak",
     "TABLE_GEOM",
     "Task",
     "TaskSpec",
     "Waypoint",
+    "diverged",
     "fingers",
     "rot_y",
     "wp",

@@ -9,6 +9,9 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from pvi_pipeline.sim.scene import finger_geoms
+from pvi_pipeline.sim.tasks.base import ON_GEOM
+
 HOUSING_HALF = (0.035, 0.035, 0.01)
 CAP_RADIUS, CAP_HALF_HEIGHT = 0.025, 0.012
 TRAVEL = 0.012  # m of cap travel
@@ -59,3 +62,57 @@ def depth(data: mujoco.MjData, name: str) -> float:
 
 def cap_top_z() -> float:
     return 2 * HOUSING_HALF[2] + 2 * CAP_HALF_HEIGHT
+
+
+# Control steps the fingers must stay on the cap while pushing it in; a slap is over sooner.
+PRESS_STEPS = 5
+
+
+class PressLatch:
+    """Remembers a deliberate press of button `name` by one arm's fingers.
+
+    It latches once that arm's fingers (and no other robot geom) have stayed on the cap for
+    PRESS_STEPS steps or more, starting above PRESSED_DEPTH and ending at or past it. A cap dipped
+    by a slap, pushed in by a wrist or by the other arm, or already down when the fingers arrived,
+    never counts.
+    """
+
+    def __init__(self, task, name: str):
+        """`task`: the bound Task (for its geom lookups); build the latch in `Task.bind`."""
+        self.task, self.name, self.cap = task, name, [f"{name}_cap"]
+        self.robot = task.robot_geoms()
+        self.reset(arm=None)
+
+    def reset(self, arm: str | None) -> None:
+        self.arm = arm
+        self.pressed_at: int | None = None  # control step of the press
+        self._t = 0
+        self._contact_steps = 0  # steps of the current finger contact
+        self._depth_before_contact = 0.0
+        self._last_depth = 0.0
+
+    def update(self, data: mujoco.MjData, may_latch: bool = True) -> None:
+        """Call after every control step; `may_latch=False` for steps where a press must not count."""
+        self._t += 1
+        now = depth(data, self.name)
+        if self.pressed_at is None:
+            if may_latch and self.arm is not None and self._only_fingers_on_cap(data):
+                if self._contact_steps == 0:
+                    self._depth_before_contact = self._last_depth
+                self._contact_steps += 1
+                pushed_through = self._depth_before_contact < PRESSED_DEPTH <= now
+                if self._contact_steps >= PRESS_STEPS and pushed_through:
+                    self.pressed_at = self._t
+            else:
+                self._contact_steps = 0
+        self._last_depth = now
+
+    def _only_fingers_on_cap(self, data) -> bool:
+        own = finger_geoms(self.arm)
+        if not self.task.near(data, own, self.cap, ON_GEOM):
+            return False
+        return not self.task.near(data, [g for g in self.robot if g not in own], self.cap, ON_GEOM)
+
+    def released(self, data) -> bool:
+        """No robot geom is on the cap any more."""
+        return not self.task.near(data, self.robot, self.cap, ON_GEOM)

@@ -1,6 +1,10 @@
 """insertion: the left arm picks the blue socket, the right arm picks the red peg, and they meet in
 the air so the peg goes into the socket and touches the pin (gym-aloha's task; ACT's waypoints
-compressed to 300 steps, final offset +-0.04 instead of +-0.05 so the peg reaches the pin; a peg grasped off-centre is pushed further in)."""
+compressed to 300 steps, final offset +-0.04 instead of +-0.05 so the peg reaches the pin; a peg grasped off-centre is pushed further in).
+
+Success: the peg touches the pin while the left gripper pinches the socket and the right one the
+peg, neither object touching the table, for HOLD_STEPS steps in a row.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +12,20 @@ import mujoco
 import numpy as np
 
 from pvi_pipeline.sim.scene import add_box_body
-from pvi_pipeline.sim.tasks.base import CLOSED, OPEN, PICK_QUAT, TABLE_GEOM, Plan, Task, TaskSpec, wp
+from pvi_pipeline.sim.tasks.base import (
+    CLOSED,
+    HOLD_STEPS,
+    ON_GEOM,
+    OPEN,
+    PICK_QUAT,
+    TABLE_GEOM,
+    Plan,
+    Streak,
+    Task,
+    TaskSpec,
+    diverged,
+    wp,
+)
 
 PEG_HALF = (0.06, 0.01, 0.01)
 SOCKET_WALLS = {  # name: (pos, half size), as in gym-aloha's bimanual_viperx_insertion.xml
@@ -32,6 +49,7 @@ class Insertion(Task):
         instruction="pick up the red peg and the blue socket and insert the peg into the socket",
         max_steps=300,
     )
+    env_bodies = ("peg", "socket")
 
     def edit_scene(self, spec: mujoco.MjSpec) -> None:
         add_box_body(spec, "peg", PEG_HALF, (1, 0, 0, 1), mass=0.05)
@@ -60,13 +78,28 @@ class Insertion(Task):
             "socket": np.array([socket[0], socket[1], SOCKET_REST_Z, 1, 0, 0, 0]),
         }
 
-    def success(self, data) -> bool:
-        pairs = self.contacts(data)
-        walls = list(SOCKET_WALLS)
+    def reset_episode(self) -> None:
+        self.inserted = Streak()
+
+    def after_step(self, data) -> None:
+        self.inserted.update(self.peg_in_socket(data, self.contacts(data)))
+
+    def peg_in_socket(self, data, pairs) -> bool:
+        """The end state: both held in the air by their own grippers, the peg on the pin."""
+        socket = [*SOCKET_WALLS, "pin"]
         return (
-            self.touching(data, ["peg"], ["pin"], pairs)
+            self.near(data, ["peg"], ["pin"], ON_GEOM)
+            and self.grasped(data, socket, "left")
+            and self.grasped(data, ["peg"], "right")
             and not self.touching(data, ["peg"], [TABLE_GEOM], pairs)
-            and not self.touching(data, [*walls, "pin"], [TABLE_GEOM], pairs)
+            and not self.touching(data, socket, [TABLE_GEOM], pairs)
+        )
+
+    def success(self, data) -> bool:
+        return (
+            self.inserted.steps >= HOLD_STEPS
+            and self.peg_in_socket(data, self.contacts(data))
+            and not diverged(data)
         )
 
     def refine_plan(self, data, plan: Plan, t: int) -> None:

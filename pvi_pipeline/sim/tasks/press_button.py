@@ -1,7 +1,9 @@
 """press_button: press the button that stays down, with the arm on its side of the table.
 
-The button's side is random, so which arm must move is visible only in the images. Success (end
-state): the cap is pushed in by at least 8 mm and no part of either robot touches it any more.
+The button's side is random, so which arm must move is visible only in the images. Success: the
+instructed arm (the one on the button's side) pressed the cap past 8 mm with its fingers (latched,
+see `buttons.PressLatch`: a slap, a wrist or the other arm does not count), the cap is still in
+and no part of either robot touches it any more.
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ import mujoco
 import numpy as np
 
 from pvi_pipeline.sim.tasks import buttons
-from pvi_pipeline.sim.tasks.base import CLOSED, PICK_QUAT, Plan, Task, TaskSpec, wp
+from pvi_pipeline.sim.tasks.base import CLOSED, PICK_QUAT, Plan, Task, TaskSpec, diverged, wp
 from pvi_pipeline.sim.tasks.buttons import PRESS_TCP_ABOVE_TOP
 
 # 4 mm deeper than the nominal press so the cap ends past the 8 mm 'pressed' depth.
@@ -24,13 +26,14 @@ class PressButton(Task):
         instruction="press the yellow button down",
         max_steps=150,
     )
+    env_buttons = ("button",)
 
     def edit_scene(self, spec: mujoco.MjSpec) -> None:
         buttons.add_button(spec, "button", rgba=(0.95, 0.8, 0, 1), spring_return=False)
 
     def bind(self, model) -> None:
         super().bind(model)
-        self._robot = self.robot_geoms()
+        self.press = buttons.PressLatch(self, "button")
 
     def sample_init(self, rng):
         side = rng.choice([-1.0, 1.0])
@@ -40,15 +43,31 @@ class PressButton(Task):
     def apply_init(self, data, init) -> None:
         buttons.place_button(self.model, "button", init["button"])
 
+    def instructed_arm(self) -> str:
+        """The arm on the button's side of the table: the one that must press it."""
+        return "left" if self.model.body("button").pos[0] < 0 else "right"
+
+    def reset_episode(self) -> None:
+        self.press.reset(arm=self.instructed_arm())
+
+    def after_step(self, data) -> None:
+        self.press.update(data)
+
     def success(self, data) -> bool:
-        return buttons.depth(data, "button") >= buttons.PRESSED_DEPTH and not self.touching(
-            data, self._robot, ["button_cap"]
+        return (
+            self.press.pressed_at is not None
+            and buttons.depth(data, "button") >= buttons.PRESSED_DEPTH
+            and self.press.released(data)
+            and not diverged(data)
         )
 
     def plan(self, data) -> Plan:
+        return self.press_plan(data, self.instructed_arm())
+
+    def press_plan(self, data, arm: str) -> Plan:
+        """Press the cap with `arm`'s closed fingertips (tests press with the wrong arm)."""
         cap = data.body("button_cap").xpos
         top = np.array([cap[0], cap[1], buttons.cap_top_z()])
-        arm = "left" if cap[0] < 0 else "right"
         quat = PICK_QUAT[arm]
         plan = Plan()
         plan.arm(arm).extend(

@@ -2,8 +2,9 @@
 and lift the red cube with the right arm.
 
 The cap springs back, so no single frame shows the press; the task latches it internally. Success
-= the left arm pressed the button before the cube left the table AND the cube ends lifted in the
-right gripper. Lifting without pressing is a failure.
+= the left arm's fingers pressed the button (`buttons.PressLatch`: not a slap, a wrist or the right
+arm) before the cube left the table AND the right gripper alone holds the cube lifted (both
+fingers, no left-arm geom on it) for HOLD_STEPS steps in a row. Lifting without pressing fails.
 """
 
 from __future__ import annotations
@@ -13,7 +14,20 @@ import numpy as np
 
 from pvi_pipeline.sim.scene import add_box_body
 from pvi_pipeline.sim.tasks import buttons
-from pvi_pipeline.sim.tasks.base import CLOSED, OPEN, PICK_QUAT, TABLE_GEOM, Plan, Task, TaskSpec, fingers, wp
+from pvi_pipeline.sim.tasks.base import (
+    CLOSED,
+    HOLD_STEPS,
+    ON_GEOM,
+    OPEN,
+    PICK_QUAT,
+    TABLE_GEOM,
+    Plan,
+    Streak,
+    Task,
+    TaskSpec,
+    diverged,
+    wp,
+)
 from pvi_pipeline.sim.tasks.buttons import PRESS_TCP_ABOVE_TOP
 
 CUBE_HALF = 0.02
@@ -30,6 +44,8 @@ class PressThenPick(Task):
         instruction="press the green button with the left arm, then pick up the red cube with the right arm",
         max_steps=280,
     )
+    env_bodies = ("box",)
+    env_buttons = ("button",)
 
     def edit_scene(self, spec: mujoco.MjSpec) -> None:
         buttons.add_button(spec, "button", rgba=(0, 0.8, 0, 1), spring_return=True)
@@ -46,29 +62,39 @@ class PressThenPick(Task):
 
     def bind(self, model) -> None:
         super().bind(model)
-        self._left_arm = [n for n in self.robot_geoms() if n.startswith("vx300s_left/")]
+        self._left_arm = self.arm_geoms("left")
+        self.press = buttons.PressLatch(self, "button")
 
     def reset_episode(self) -> None:
-        self.pressed_at: int | None = None  # control step of the first valid press
-        self._t = 0
+        self.press.reset(arm="left")
+        self.lifted_steps = Streak()
+
+    @property
+    def pressed_at(self) -> int | None:
+        """Control step of the first valid press, None if none yet."""
+        return self.press.pressed_at
 
     def after_step(self, data) -> None:
-        self._t += 1
-        if self.pressed_at is None and buttons.depth(data, "button") >= buttons.PRESSED_DEPTH:
-            cube_on_table = data.body("box").xpos[2] < CUBE_HALF + 0.01
-            if cube_on_table and self.touching(data, self._left_arm, ["button_cap"]):
-                self.pressed_at = self._t
+        # A press counts only while the cube is still on the table (press, then pick).
+        self.press.update(data, may_latch=data.body("box").xpos[2] < CUBE_HALF + 0.01)
+        self.lifted_steps.update(self.cube_lifted(data))
 
     def cube_lifted(self, data) -> bool:
-        pairs = self.contacts(data)
+        """The right gripper alone holds the cube in the air."""
         return (
             data.body("box").xpos[2] > LIFT_Z
-            and self.touching(data, ["box"], fingers("right"), pairs)
-            and not self.touching(data, ["box"], [TABLE_GEOM], pairs)
+            and self.grasped(data, ["box"], "right")
+            and not self.touching(data, ["box"], [TABLE_GEOM])
+            and not self.near(data, ["box"], self._left_arm, ON_GEOM)
         )
 
     def success(self, data) -> bool:
-        return self.pressed_at is not None and self.cube_lifted(data)
+        return (
+            self.pressed_at is not None
+            and self.lifted_steps.steps >= HOLD_STEPS
+            and self.cube_lifted(data)
+            and not diverged(data)
+        )
 
     def plan(self, data) -> Plan:
         cap = data.body("button_cap").xpos.copy()

@@ -1,7 +1,9 @@
 """stack_cubes: the right arm picks the red cube and stacks it on the green cube.
 
-Success (end state): the red cube rests on top of the green one (centred within 2 cm, one cube
-height above it), the green cube is on the table, and no robot part touches the red cube.
+Success: the right gripper carried the red cube (latched: pinched, above stacking height), and
+now it rests on top of the green one (centred within 2 cm, one cube height above it), the green
+cube is on the table and no robot part is on the red cube, for HOLD_STEPS steps in a row. A cube
+knocked onto the other is not a stack.
 """
 
 from __future__ import annotations
@@ -10,9 +12,24 @@ import mujoco
 import numpy as np
 
 from pvi_pipeline.sim.scene import add_box_body
-from pvi_pipeline.sim.tasks.base import CLOSED, OPEN, PICK_QUAT, TABLE_GEOM, Plan, Task, TaskSpec, wp
+from pvi_pipeline.sim.tasks.base import (
+    CLOSED,
+    HOLD_STEPS,
+    ON_GEOM,
+    OPEN,
+    PICK_QUAT,
+    TABLE_GEOM,
+    Plan,
+    Streak,
+    Task,
+    TaskSpec,
+    diverged,
+    wp,
+)
 
 CUBE_HALF = 0.02
+# Red cube centre height that counts as carried: above where it sits once stacked (6 cm).
+CARRY_Z = 4 * CUBE_HALF
 
 
 class StackCubes(Task):
@@ -22,6 +39,7 @@ class StackCubes(Task):
         instruction="stack the red cube on top of the green cube",
         max_steps=250,
     )
+    env_bodies = ("red_cube", "green_cube")
     friction_compensation = True
 
     def edit_scene(self, spec: mujoco.MjSpec) -> None:
@@ -40,7 +58,16 @@ class StackCubes(Task):
         pose = lambda xy: np.array([xy[0], xy[1], CUBE_HALF, 1, 0, 0, 0])  # noqa: E731
         return {"red_cube": pose(red), "green_cube": pose(green)}
 
-    def success(self, data) -> bool:
+    def reset_episode(self) -> None:
+        self.carried = False  # the right gripper held the red cube above stacking height
+        self.stacked_steps = Streak()
+
+    def after_step(self, data) -> None:
+        self.carried |= data.body("red_cube").xpos[2] > CARRY_Z and self.grasped(data, ["red_cube"], "right")
+        self.stacked_steps.update(self.stacked(data))
+
+    def stacked(self, data) -> bool:
+        """The end state: red resting on green, green on the table, the robot off the red cube."""
         red, green = data.body("red_cube").xpos, data.body("green_cube").xpos
         pairs = self.contacts(data)
         return (
@@ -48,7 +75,15 @@ class StackCubes(Task):
             and abs(red[2] - green[2] - 2 * CUBE_HALF) < 0.008
             and self.touching(data, ["green_cube"], [TABLE_GEOM], pairs)
             and not self.touching(data, ["red_cube"], [TABLE_GEOM], pairs)
-            and not self.touching(data, ["red_cube"], self._robot, pairs)
+            and not self.near(data, ["red_cube"], self._robot, ON_GEOM)
+        )
+
+    def success(self, data) -> bool:
+        return (
+            self.carried
+            and self.stacked_steps.steps >= HOLD_STEPS
+            and self.stacked(data)
+            and not diverged(data)
         )
 
     def plan(self, data) -> Plan:

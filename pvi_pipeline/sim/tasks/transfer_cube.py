@@ -1,5 +1,10 @@
 """transfer_cube: the right arm picks the red cube and hands it to the left arm (gym-aloha's task,
-with ACT's waypoints compressed from 400 to 300 steps)."""
+with ACT's waypoints compressed from 400 to 300 steps).
+
+Success: the right gripper once held the cube in the air (latched), and now the left gripper
+pinches it (both fingers) above 10 cm, away from the table and the right fingers, for HOLD_STEPS
+steps in a row. A cube flung up that brushes a left finger is not a handover.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +12,21 @@ import mujoco
 import numpy as np
 
 from pvi_pipeline.sim.scene import add_box_body
-from pvi_pipeline.sim.tasks.base import CLOSED, OPEN, PICK_QUAT, TABLE_GEOM, Plan, Task, TaskSpec, fingers, wp
+from pvi_pipeline.sim.tasks.base import (
+    CLOSED,
+    HOLD_STEPS,
+    ON_GEOM,
+    OPEN,
+    PICK_QUAT,
+    TABLE_GEOM,
+    Plan,
+    Streak,
+    Task,
+    TaskSpec,
+    diverged,
+    fingers,
+    wp,
+)
 
 CUBE_HALF = 0.02
 LIFT_Z = 0.10  # cube centre height that counts as "in the air"
@@ -22,6 +41,7 @@ class TransferCube(Task):
         instruction="pick up the red cube with the right arm and hand it over to the left arm",
         max_steps=300,
     )
+    env_bodies = ("box",)
 
     def edit_scene(self, spec: mujoco.MjSpec) -> None:
         add_box_body(spec, "box", (CUBE_HALF,) * 3, (1, 0, 0, 1), mass=0.05)
@@ -31,13 +51,32 @@ class TransferCube(Task):
         xy = rng.uniform([0.0, 0.4], [0.2, 0.6])
         return {"box": np.array([xy[0], xy[1], CUBE_HALF, 1, 0, 0, 0])}
 
-    def success(self, data) -> bool:
+    def reset_episode(self) -> None:
+        self.right_carried = False  # the right gripper held the cube in the air at some step
+        self.left_hold = Streak()
+
+    def after_step(self, data) -> None:
         pairs = self.contacts(data)
+        self.right_carried |= self.in_air(data, pairs) and self.grasped(data, ["box"], "right")
+        self.left_hold.update(self.handed_over(data, pairs))
+
+    def in_air(self, data, pairs) -> bool:
+        return data.body("box").xpos[2] > LIFT_Z and not self.touching(data, ["box"], [TABLE_GEOM], pairs)
+
+    def handed_over(self, data, pairs) -> bool:
+        """The end state: the left gripper alone holds the cube in the air."""
         return (
-            data.body("box").xpos[2] > LIFT_Z
-            and self.touching(data, ["box"], fingers("left"), pairs)
-            and not self.touching(data, ["box"], fingers("right"), pairs)
-            and not self.touching(data, ["box"], [TABLE_GEOM], pairs)
+            self.in_air(data, pairs)
+            and self.grasped(data, ["box"], "left")
+            and not self.near(data, ["box"], fingers("right"), ON_GEOM)
+        )
+
+    def success(self, data) -> bool:
+        return (
+            self.right_carried
+            and self.left_hold.steps >= HOLD_STEPS
+            and self.handed_over(data, self.contacts(data))
+            and not diverged(data)
         )
 
     def plan(self, data) -> Plan:

@@ -1,0 +1,119 @@
+"""Closed-loop competence of base policies, against each task's chance floor, through the real CLI.
+
+Per task: `demos` -> `extract` (VLM features only: a base policy reads nothing else) -> two base
+runs on the same cache, one in low-dim mode (`--env-state`: proprio + object poses) and one from
+the cached visual features alone -> `eval` of each on held-out seeds. Every stage is the command
+a user types, so a killed run continues where it stopped when re-run with the same arguments.
+
+    python bench/bench_competence.py --out competence_out            # the docs/results.md table
+    python bench/bench_competence.py --out /tmp/c --episodes 10 --steps 200 --rollouts 5   # smoke
+
+Writes OUT/competence.json and OUT/competence.md (the table with Wilson intervals, the floor beside
+every row, and each stage's wall time) and prints the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from pvi_pipeline.evaluation.wilson import wilson_interval
+from pvi_pipeline.sim.floors import chance_floor, format_floor
+
+MODES = {"low-dim": ["--env-state"], "vision": []}
+
+
+def cli(*argv: str) -> float:
+    """Run one pvi-pipeline command; returns its wall time (s)."""
+    print("$ pvi-pipeline " + " ".join(argv), flush=True)
+    start = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "pvi_pipeline", *argv], check=True)
+    return time.perf_counter() - start
+
+
+def success(eval_dir: Path, task: str) -> tuple[int, int]:
+    info = json.loads((eval_dir / "eval_info.json").read_text())
+    (entry,) = [t for t in info["per_task"] if t["task_id"] == task]
+    return entry["metrics"]["n_success"], entry["metrics"]["n_episodes"]
+
+
+def run_task(task: str, args, out: Path) -> list[dict]:
+    data, cache = out / "datasets" / task, out / "caches" / f"{task}.zarr"
+    wall = {
+        "demos": cli("demos", "--task", task, "--episodes", str(args.episodes), "--seed", "0",
+                     "--image-size", args.image_size, "--out", str(data)),
+        "extract": cli("extract", "--dataset", str(data), "--out", str(cache), "--vlm", "vlm-tiny"),
+    }  # fmt: skip
+    rows = []
+    for mode, flags in MODES.items():
+        if mode not in args.modes:
+            continue
+        run, ev = out / "runs" / f"{task}-{mode}", out / "evals" / f"{task}-{mode}"
+        train_s = cli("train", "--cache", str(cache), "--method", "base", "--out", str(run), *flags,
+                      "--steps", str(args.steps), "--batch-size", str(args.batch_size), "--lr", str(args.lr),
+                      "--checkpoint-every", str(args.steps), "--seed", "0", "--threads", str(args.threads),
+                      *(["--resume"] if run.exists() else []))  # fmt: skip
+        eval_s = cli("eval", "--run", str(run), "--task", task, "--episodes", str(args.rollouts),
+                     "--workers", str(args.workers), "--videos", "2", "--out", str(ev))  # fmt: skip
+        k, n = success(ev, task)
+        lo, hi = wilson_interval(k, n)
+        rows.append({
+            "task": task, "mode": mode, "successes": k, "rollouts": n, "wilson95": [lo, hi],
+            "floor": chance_floor(task), "wall_s": {**wall, "train": train_s, "eval": eval_s},
+            "run": str(run), "eval": str(ev),
+        })  # fmt: skip
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    lines = [
+        "| task | policy | success | 95 % Wilson | chance floor (zero+random+jitter) | above floor | "
+        "wall s (demos / extract / train / eval) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lo, hi = r["wilson95"]
+        floor = r["floor"]
+        above = "n/a" if floor is None else ("yes" if lo > floor["wilson95_upper"] else "no")
+        w = r["wall_s"]
+        lines.append(
+            f"| {r['task']} | base, {r['mode']} | {r['successes']}/{r['rollouts']} "
+            f"({100 * r['successes'] / r['rollouts']:.0f} %) | [{100 * lo:.0f}, {100 * hi:.0f}] % | "
+            f"{format_floor(floor)} | {above} | "
+            f"{w['demos']:.0f} / {w['extract']:.0f} / {w['train']:.0f} / {w['eval']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--out", type=Path, default=Path("competence_out"))
+    ap.add_argument("--tasks", default="press_button,transfer_cube")
+    ap.add_argument("--modes", default="low-dim,vision")
+    ap.add_argument("--episodes", type=int, default=100, help="demos per task")
+    ap.add_argument("--image-size", default="96x128")
+    ap.add_argument("--steps", type=int, default=4000)
+    ap.add_argument("--batch-size", type=int, default=64)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--rollouts", type=int, default=50)
+    ap.add_argument("--workers", type=int, default=1, help="eval worker processes")
+    ap.add_argument(
+        "--threads", type=int, default=1,
+        help="torch threads of train (1: a tiny head gains little from 2, and loses 10x+ when another job shares the cores)",
+    )  # fmt: skip
+    args = ap.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = [row for task in args.tasks.split(",") for row in run_task(task, args, args.out)]
+    (args.out / "competence.json").write_text(json.dumps({"args": vars(args) | {"out": str(args.out)},
+                                                          "rows": rows}, indent=2))  # fmt: skip
+    md = table(rows)
+    (args.out / "competence.md").write_text(md + "\n")
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
