@@ -21,7 +21,8 @@ TOY = {
     "name": "toy",
     "demos": {"tasks": ["press_button"], "episodes": 1, "seed": 0, "image_size": "48x64"},
     "extract": {"encoders": ["vjepa2-tiny"], "vlm": "vlm-tiny", "frames": 2, "anchor_stride": 5},
-    "base": {"steps": 6, "batch_size": 4, "preset": "tiny"},
+    # Low-dim base (proprio + object poses), as the quickstart trains it; the fine-tunes inherit it.
+    "base": {"steps": 6, "batch_size": 4, "preset": "tiny", "env_state": True},
     "finetune": {"steps": 4, "batch_size": 4, "preset": "tiny"},
     "runs": [{"name": "none", "method": "none"}, {"name": "pvi", "method": "pvi", "aux": ["vjepa2"]}],
     "eval": {"episodes": 1, "max_steps": 24, "videos": 1, "workers": 1},
@@ -88,10 +89,15 @@ def test_toy_experiment_end_to_end_and_rerun_changes_nothing(tmp_path: Path):
         "eval",
         "report",
     ]
+    assert "--env-state" in plan.steps[2].argv and "--env-state" not in plan.steps[3].argv
     run_plan(plan, cfg, tmp_path)
     _check_artifacts(plan)
+    for step in plan.steps[2:4]:  # base and fine-tune both condition on the environment state
+        head = json.loads((step.output / "config.json").read_text())["head"]
+        assert head["env_state_dim"] == 3
     table = headline_table(plan.report / "report.json")
     assert "press_button" in table and "none" in table and ("(0/1)" in table or "(1/1)" in table)
+    assert "chance floor press_button: 0/300" in table
     before = _snapshot(plan)
     run_plan(plan, cfg, tmp_path)  # the same command again: everything is already done
     assert _snapshot(plan) == before

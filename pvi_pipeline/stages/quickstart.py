@@ -1,7 +1,8 @@
 """`pvi-pipeline quickstart`: the whole idea, end to end, on CPU defaults.
 
-demos (a memory task + a standard task) → extract (tiny V-JEPA2 + tiny VLM) → train `base` on
-the multi-task mixture → fine-tune `none` and `pvi` from it → closed-loop eval of both → report.
+demos (press_button, with object poses) → extract (tiny V-JEPA2 + tiny VLM) → train a low-dim
+`base` (proprio + `observation.environment_state`) → fine-tune `none` and `pvi` from it →
+closed-loop eval of both → report, with each task's chance floor beside its success rate.
 It is the built-in `quickstart` experiment; re-running the same command continues.
 """
 
@@ -64,4 +65,20 @@ def headline_table(report_json: Path) -> str:
             cells.append(f"{t['pc_success']:.0f} [{lo:.0f}-{hi:.0f}] ({t['successes']}/{t['n']})".ljust(24))
         lines.append(task.ljust(width) + "".join(cells))
     lines.append("average".ljust(width) + "".join(f"{run['average']:.1f}".ljust(24) for run in runs.values()))
+    lines += _floor_lines(runs, tasks)
     return "\n".join(lines)
+
+
+def _floor_lines(runs: dict, tasks: list[str]) -> list[str]:
+    """Each task's chance floor, and which runs clear it: Wilson lower bound above its upper bound."""
+    lines = []
+    for task in tasks:
+        floor = next(iter(runs.values()))["tasks"][task].get("chance_floor")
+        if floor is None:
+            continue
+        above = [name for name, run in runs.items() if run["tasks"][task]["ci95"][0] > floor["ci95"][1]]
+        lines.append(
+            f"chance floor {task}: {floor['successes']}/{floor['n']} (<= {floor['ci95'][1]:.1f} %, "
+            f"zero + random + jitter); above it: {', '.join(above) or 'none'}"
+        )
+    return lines
