@@ -20,6 +20,7 @@ from gym_aloha.constants import (
 from pvi_pipeline.schemas.keys import ACTION_DIM, VIEWS
 from pvi_pipeline.sim.scene import HOME_QPOS, NUM_ARM_QPOS, SceneRenderer, build_model
 from pvi_pipeline.sim.tasks import make_task
+from pvi_pipeline.sim.tasks.base import diverged
 
 FPS = 50
 PHYSICS_DT = 0.002
@@ -121,7 +122,8 @@ class SimEnv:
         return qpos_to_state(self.data.qpos)
 
     def success(self) -> bool:
-        return bool(self.task.success(self.data))
+        # Once MuJoCo has reset diverged physics mid-episode, nothing after it is an achievement.
+        return not diverged(self.data) and bool(self.task.success(self.data))
 
     @property
     def done(self) -> bool:

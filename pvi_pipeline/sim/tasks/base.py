@@ -213,6 +213,11 @@ class Streak:
     def update(self, holds: bool) -> None:
         self.steps = self.steps + 1 if holds else 0
 
+    @property
+    def held(self) -> bool:
+        """The condition has held for HOLD_STEPS steps in a row."""
+        return self.steps >= HOLD_STEPS
+
 
 def fingers(arm: str) -> tuple[str, str]:
     return finger_geoms(arm)

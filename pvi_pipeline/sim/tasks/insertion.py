@@ -14,7 +14,6 @@ import numpy as np
 from pvi_pipeline.sim.scene import add_box_body
 from pvi_pipeline.sim.tasks.base import (
     CLOSED,
-    HOLD_STEPS,
     ON_GEOM,
     OPEN,
     PICK_QUAT,
@@ -23,7 +22,6 @@ from pvi_pipeline.sim.tasks.base import (
     Streak,
     Task,
     TaskSpec,
-    diverged,
     wp,
 )
 
@@ -96,11 +94,7 @@ class Insertion(Task):
         )
 
     def success(self, data) -> bool:
-        return (
-            self.inserted.steps >= HOLD_STEPS
-            and self.peg_in_socket(data, self.contacts(data))
-            and not diverged(data)
-        )
+        return self.inserted.held and self.peg_in_socket(data, self.contacts(data))
 
     def refine_plan(self, data, plan: Plan, t: int) -> None:
         # Both objects are held apart in the air by now. A grasp that lands off-centre along the

@@ -12,7 +12,6 @@ import numpy as np
 from pvi_pipeline.sim.scene import add_box_body
 from pvi_pipeline.sim.tasks.base import (
     CLOSED,
-    HOLD_STEPS,
     OPEN,
     PICK_QUAT,
     TABLE_GEOM,
@@ -20,7 +19,6 @@ from pvi_pipeline.sim.tasks.base import (
     Streak,
     Task,
     TaskSpec,
-    diverged,
     wp,
 )
 
@@ -66,7 +64,7 @@ class LiftBar(Task):
         )
 
     def success(self, data) -> bool:
-        return self.lifted_steps.steps >= HOLD_STEPS and self.lifted(data) and not diverged(data)
+        return self.lifted_steps.held and self.lifted(data)
 
     def plan(self, data) -> Plan:
         bar = data.body("bar").xpos.copy()

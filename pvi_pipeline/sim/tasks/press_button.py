@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 
 from pvi_pipeline.sim.tasks import buttons
-from pvi_pipeline.sim.tasks.base import CLOSED, PICK_QUAT, Plan, Task, TaskSpec, diverged, wp
+from pvi_pipeline.sim.tasks.base import CLOSED, PICK_QUAT, Plan, Task, TaskSpec, wp
 from pvi_pipeline.sim.tasks.buttons import PRESS_TCP_ABOVE_TOP
 
 # 4 mm deeper than the nominal press so the cap ends past the 8 mm 'pressed' depth.
@@ -58,7 +58,6 @@ class PressButton(Task):
             self.press.pressed_at is not None
             and buttons.depth(data, "button") >= buttons.PRESSED_DEPTH
             and self.press.released(data)
-            and not diverged(data)
         )
 
     def plan(self, data) -> Plan:

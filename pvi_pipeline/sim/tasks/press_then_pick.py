@@ -16,7 +16,6 @@ from pvi_pipeline.sim.scene import add_box_body
 from pvi_pipeline.sim.tasks import buttons
 from pvi_pipeline.sim.tasks.base import (
     CLOSED,
-    HOLD_STEPS,
     ON_GEOM,
     OPEN,
     PICK_QUAT,
@@ -25,7 +24,6 @@ from pvi_pipeline.sim.tasks.base import (
     Streak,
     Task,
     TaskSpec,
-    diverged,
     wp,
 )
 from pvi_pipeline.sim.tasks.buttons import PRESS_TCP_ABOVE_TOP
@@ -89,12 +87,7 @@ class PressThenPick(Task):
         )
 
     def success(self, data) -> bool:
-        return (
-            self.pressed_at is not None
-            and self.lifted_steps.steps >= HOLD_STEPS
-            and self.cube_lifted(data)
-            and not diverged(data)
-        )
+        return self.pressed_at is not None and self.lifted_steps.held and self.cube_lifted(data)
 
     def plan(self, data) -> Plan:
         cap = data.body("button_cap").xpos.copy()

@@ -14,7 +14,6 @@ import numpy as np
 from pvi_pipeline.sim.scene import add_box_body
 from pvi_pipeline.sim.tasks.base import (
     CLOSED,
-    HOLD_STEPS,
     ON_GEOM,
     OPEN,
     PICK_QUAT,
@@ -23,7 +22,6 @@ from pvi_pipeline.sim.tasks.base import (
     Streak,
     Task,
     TaskSpec,
-    diverged,
     wp,
 )
 
@@ -79,12 +77,7 @@ class StackCubes(Task):
         )
 
     def success(self, data) -> bool:
-        return (
-            self.carried
-            and self.stacked_steps.steps >= HOLD_STEPS
-            and self.stacked(data)
-            and not diverged(data)
-        )
+        return self.carried and self.stacked_steps.held and self.stacked(data)
 
     def plan(self, data) -> Plan:
         red = data.body("red_cube").xpos.copy()

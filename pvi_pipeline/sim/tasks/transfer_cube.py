@@ -14,7 +14,6 @@ import numpy as np
 from pvi_pipeline.sim.scene import add_box_body
 from pvi_pipeline.sim.tasks.base import (
     CLOSED,
-    HOLD_STEPS,
     ON_GEOM,
     OPEN,
     PICK_QUAT,
@@ -23,7 +22,6 @@ from pvi_pipeline.sim.tasks.base import (
     Streak,
     Task,
     TaskSpec,
-    diverged,
     fingers,
     wp,
 )
@@ -72,12 +70,7 @@ class TransferCube(Task):
         )
 
     def success(self, data) -> bool:
-        return (
-            self.right_carried
-            and self.left_hold.steps >= HOLD_STEPS
-            and self.handed_over(data, self.contacts(data))
-            and not diverged(data)
-        )
+        return self.right_carried and self.left_hold.held and self.handed_over(data, self.contacts(data))
 
     def plan(self, data) -> Plan:
         box = data.body("box").xpos.copy()
