@@ -8,7 +8,7 @@ import sys
 
 import typer
 
-from pvi_pipeline.errors import UserError
+from pvi_pipeline.errors import PREEMPTED_EXIT_CODE, USER_ERROR_EXIT_CODE, Preempted, UserError
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -54,4 +54,7 @@ def main() -> None:
         app()
     except UserError as err:
         typer.secho(f"error: {err}", fg=typer.colors.RED, err=True)
-        sys.exit(2)
+        sys.exit(USER_ERROR_EXIT_CODE)
+    except Preempted as err:
+        typer.secho(f"pre-empted: {err}", fg=typer.colors.YELLOW, err=True)
+        sys.exit(PREEMPTED_EXIT_CODE)

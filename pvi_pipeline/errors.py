@@ -1,4 +1,10 @@
-"""Errors a user can act on. The CLI prints them without a traceback."""
+"""Errors a user can act on, and the exit codes the CLI gives them. The CLI prints them without a
+traceback."""
+
+# Exit codes of `pvi-pipeline` (documented in the user guide's reliability section).
+USER_ERROR_EXIT_CODE = 2
+# sysexits' EX_TEMPFAIL: the stage stopped early on purpose and saved its progress; re-run to go on.
+PREEMPTED_EXIT_CODE = 75
 
 
 class UserError(Exception):
@@ -6,4 +12,12 @@ class UserError(Exception):
 
     The message must say what is wrong and where (file, episode, field) and, where it can,
     what to do about it.
+    """
+
+
+class Preempted(Exception):
+    """A stage stopped on a pre-emption signal (SIGTERM / SIGUSR1) after saving a checkpoint.
+
+    It is not a success: `train && eval` and the experiment orchestrator must not go on with a
+    partial model. Re-running the same command continues from the checkpoint.
     """

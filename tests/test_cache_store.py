@@ -120,6 +120,37 @@ def test_lease_claim_takeover_and_lost_commit(tmp_path):
     assert store.is_committed(unit.id) and a.claimed() == {}
 
 
+def test_disk_full_while_claiming_leaves_no_lease(tmp_path, monkeypatch):
+    """ENOSPC while writing a claim: the error names the lease path, and no empty lease is left
+    that would read as a live holder for the whole --lease-timeout."""
+    import errno
+    import json
+
+    store, _ = _empty(tmp_path)
+    ledger = Ledger(store.path, timeout_s=600)
+
+    def disk_full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with monkeypatch.context() as m:
+        m.setattr(json, "dump", disk_full)
+        with pytest.raises(OSError, match=r"lease of 00_000003.*g000000\.json"):
+            ledger.claim("00_000003")
+    assert os.listdir(ledger.root / "leases" / "00_000003") == []  # no lease, no temp file
+    assert ledger.claim("00_000003") is not None  # claimable at once, not after 600 s
+
+
+def test_unreadable_lease_is_taken_over_at_once(tmp_path):
+    """A 0-byte lease (left by an older version that created the file before writing it) holds
+    nothing: it is taken over without waiting for the timeout."""
+    store, _ = _empty(tmp_path)
+    folder = store.ledger.root / "leases" / "00_000004"
+    folder.mkdir(parents=True)
+    (folder / "g000000.json").touch()
+    taken = Ledger(store.path, timeout_s=600).claim("00_000004")
+    assert taken is not None and taken.generation == 1
+
+
 def test_exclusive_claim_under_contention(tmp_path):
     from concurrent.futures import ThreadPoolExecutor
 

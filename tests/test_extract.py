@@ -150,10 +150,29 @@ def test_dask_local_cluster_equals_local_run(tmp_path, dataset, reference):
     assert array_digests(out) == reference[1]
 
 
+def test_the_same_dataset_at_another_path_continues_the_store(tmp_path, dataset):
+    """Shared storage mounted at another path on a second machine: the fingerprint is the data's
+    content identity, not its path, so extract there continues the same store."""
+    import shutil
+
+    out = tmp_path / "shared.zarr"
+    moved = tmp_path / "other_mount" / "ds"
+    shutil.copytree(dataset, moved)
+    prepare_store(_job([dataset], out), make_plan(_job([dataset], out)))
+    text, failed = run(_job([moved], out), progress=False)
+    store = CacheStore.open(out)
+    assert failed == 0 and all(store.is_committed(u.id) for u in store.units())
+    assert make_plan(_job([moved], out)).layout.fingerprint() == store.fingerprint
+
+
 def test_fingerprint_mismatch_is_refused(tmp_path, dataset, reference):
     out, _ = reference
-    with pytest.raises(UserError, match="other settings"):
+    # the refusal names what differs, and does not offer the destructive flag first
+    with pytest.raises(
+        UserError, match=r"other settings.*window\.num_frames: store 2 vs now 3.*another --out"
+    ) as err:
         run(_job([dataset], out, frames=3), progress=False)
+    assert str(err.value).index("another --out") < str(err.value).index("--overwrite")
     copy = tmp_path / "over.zarr"
     run(_job([dataset], copy, anchor_stride=4), progress=False)
     text, failed = run(_job([dataset], copy), overwrite=True, progress=False)

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 
-from pvi_pipeline.errors import UserError
+from pvi_pipeline.errors import PREEMPTED_EXIT_CODE, Preempted, UserError
 from pvi_pipeline.schemas.run import TrainConfig
 from pvi_pipeline.training.checkpoint import last_checkpoint
 from pvi_pipeline.training.metrics import read_metrics
@@ -142,10 +142,89 @@ def test_sigterm_saves_checkpoint_and_exits_cleanly(demo_cache, tmp_path):
         time.sleep(0.05)
     proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == 0, stderr[-2000:]
-    assert "pre-empted" in stdout
+    # a pre-empted run is not a finished one: its own exit code, so `train && eval` stops
+    assert proc.returncode == PREEMPTED_EXIT_CODE, stderr[-2000:]
+    assert "pre-empted" in stdout and "--resume" in stderr
     ck = last_checkpoint(out / "checkpoints")
     assert ck is not None and 1 <= ck.step < 1000
+
+
+def test_experiment_stops_at_a_preempted_train(demo_cache, tmp_path):
+    """One SIGTERM during the base run ends the orchestrator with Preempted: the fine-tune
+    planned after it never starts from the partial base."""
+    import threading
+
+    from pvi_pipeline.stages.experiment import Plan, Step, load_experiment, run_plan
+
+    base, tune = tmp_path / "runs" / "base", tmp_path / "runs" / "tune"
+    common = ["--cache", str(demo_cache), "--steps", "1000", "--batch-size", "2", "--threads", "1"]
+    plan = Plan()
+    plan.add(
+        Step("base", ["train", "--method", "base", "--out", str(base), "--log-every", "1", *common], base)
+    )
+    plan.add(
+        Step("tune", ["train", "--method", "none", "--init", str(base), "--out", str(tune), *common], tune)
+    )
+
+    def preempt_once_training() -> None:
+        deadline = time.time() + 120
+        while time.time() < deadline and not read_metrics(base):
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    killer = threading.Thread(target=preempt_once_training, daemon=True)
+    killer.start()
+    with pytest.raises(Preempted, match="--resume"):
+        run_plan(plan, load_experiment("quickstart"), tmp_path)
+    killer.join(timeout=5)
+    assert 1 <= last_checkpoint(base / "checkpoints").step < 1000
+    assert not tune.exists()
+
+
+def test_second_writer_on_one_run_dir_is_refused(demo_cache, tmp_path):
+    """Two trains on one --out: the second is refused with the holder named, touching nothing;
+    once the holder is killed (provably gone on this host), a resume takes over at once."""
+    out = tmp_path / "shared"
+    args = _cli(
+        "train", "--cache", demo_cache, "--method", "base", "--out", out, "--steps", 1000,
+        "--batch-size", 2, "--checkpoint-every", 2, "--log-every", 1, "--threads", 1,
+    )  # fmt: skip
+    proc = subprocess.Popen(entry_cmd(*args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and last_checkpoint(out / "checkpoints") is None:
+            time.sleep(0.05)
+        config = (out / "config.json").read_bytes()
+        with pytest.raises(UserError, match=f"another train run is writing here .*pid {proc.pid}"):
+            train(_cfg(demo_cache, out, steps=1000, checkpoint_every=2), resume=True, progress=False)
+        with pytest.raises(UserError, match="another train run"):
+            train(_cfg(demo_cache, out, steps=1000), overwrite=True, progress=False)
+        assert (out / "config.json").read_bytes() == config and proc.poll() is None
+    finally:
+        proc.kill()
+        proc.wait(timeout=30)
+    stopped = last_checkpoint(out / "checkpoints").step
+    result = train(_cfg(demo_cache, out, steps=stopped + 2, checkpoint_every=2), stop_after=stopped + 1,
+                   resume=False, overwrite=True, progress=False)  # fmt: skip
+    assert result.step == stopped + 1
+    assert not (tmp_path / ".shared.lock").exists()  # released and cleaned
+
+
+def test_resume_skips_a_truncated_checkpoint(demo_cache, tmp_path, capsys):
+    """A torn training_state.pt in the newest checkpoint: --resume says so and continues from the
+    previous intact one, ending where an uninterrupted run ends."""
+    ref, cut = tmp_path / "ref", tmp_path / "cut"
+    train(_cfg(demo_cache, ref, steps=9), progress=False)
+    train(_cfg(demo_cache, cut, steps=9), stop_after=6, progress=False)
+    torn = cut / "checkpoints" / "000006" / "training_state.pt"
+    torn.write_bytes(torn.read_bytes()[:100])
+
+    result = train(_cfg(demo_cache, cut, steps=9), resume=True, progress=False)
+    assert result.step == 9
+    assert f"{torn.parent}: cannot resume from it" in capsys.readouterr().err
+    assert [r["step"] for r in read_metrics(cut)] == list(range(1, 10))
+    a, b = _weights(ref), _weights(cut)
+    assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_resume_of_a_finished_run_says_so_and_changes_nothing(demo_cache, tmp_path):

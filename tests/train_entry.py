@@ -6,7 +6,7 @@ import sys
 import torch
 import typer
 
-from pvi_pipeline.errors import UserError
+from pvi_pipeline.errors import PREEMPTED_EXIT_CODE, Preempted, UserError
 from pvi_pipeline.stages.train import command
 
 app = typer.Typer(pretty_exceptions_enable=False)
@@ -25,3 +25,6 @@ if __name__ == "__main__":
     except UserError as err:
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)
+    except Preempted as err:
+        print(f"pre-empted: {err}", file=sys.stderr)
+        sys.exit(PREEMPTED_EXIT_CODE)

@@ -284,7 +284,7 @@ def prepare_store(job: ExtractJob, plan: Plan, overwrite: bool = False) -> Cache
     path = Path(job.out)
     if path.exists() and (path / "zarr.json").exists() and not overwrite:
         store = CacheStore.open(path, lease_timeout_s=job.lease_timeout_s)
-        store._check_fingerprint(plan.layout.fingerprint())
+        store.check_layout(plan.layout)
         return store
     stats = dataset_stats(plan.infos, env_state=ENV_STATE_FEATURE in plan.layout.features)
     return CacheStore.create(

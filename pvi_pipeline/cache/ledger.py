@@ -10,25 +10,22 @@ coordinate the same way:
     _ledger/done/<unit>.json        the commit marker (written last, temp + os.replace)
     _ledger/failed/<unit>.json      why the unit's last attempt failed
 
-Claiming is an exclusive create (`O_CREAT | O_EXCL`) of generation 0; taking over a lease that
-was not renewed for `timeout_s` (or whose holder on this host has died) is an exclusive create
-of generation N+1, so exactly one of
-several contenders wins either way. A holder that finds a higher generation than its own has
-lost the unit and must not commit it.
+Leases are `pvi_pipeline.leases`: exactly one of several contenders wins a unit, a holder that
+stops renewing (or dies on this host) is taken over, and a holder that lost its unit must not
+commit it.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import shutil
 import socket
-import threading
 import time
 import uuid
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from pvi_pipeline.leases import Lease, Leases
 
 LEDGER_DIR = "_ledger"
 
@@ -48,51 +45,13 @@ def read_json(path: Path) -> Any:
         return json.load(f)
 
 
-@dataclass
-class Lease:
-    """A held claim on one unit. `renew()` keeps it alive; `is_current()` checks it was not taken."""
-
-    ledger: Ledger
-    unit: str
-    generation: int
-    path: Path
-    _keeper: threading.Thread | None = field(default=None, repr=False)
-    _stop: threading.Event = field(default_factory=threading.Event, repr=False)
-
-    def renew(self) -> None:
-        try:
-            os.utime(self.path)
-        except FileNotFoundError:
-            pass  # released or cleaned up; is_current() reports it
-
-    def is_current(self) -> bool:
-        return self.ledger._generations(self.unit)[-1:] == [self.generation]
-
-    def keep_alive(self, every_s: float) -> None:
-        """Renew from a daemon thread every `every_s` seconds until `release()`."""
-
-        def loop() -> None:
-            while not self._stop.wait(every_s):
-                self.renew()
-
-        self._keeper = threading.Thread(target=loop, name=f"lease-{self.unit}", daemon=True)
-        self._keeper.start()
-
-    def release(self) -> None:
-        """Stop renewing and remove this unit's lease files (if we still hold it)."""
-        self._stop.set()
-        if self._keeper is not None:
-            self._keeper.join()
-        if self.is_current():
-            shutil.rmtree(self.ledger.root / "leases" / self.unit, ignore_errors=True)
-
-
 class Ledger:
     """File-based ledger of one store. `timeout_s`: a lease older than this is taken over."""
 
     def __init__(self, store_path: str | os.PathLike, timeout_s: float = 600.0):
         self.root = Path(store_path) / LEDGER_DIR
         self.timeout_s = float(timeout_s)
+        self.leases = Leases(self.root / "leases", timeout_s)
 
     @staticmethod
     def initialize(store_path: Path, units: list[dict[str, Any]]) -> None:
@@ -105,33 +64,7 @@ class Ledger:
     def units(self) -> list[dict[str, Any]]:
         return read_json(self.root / "units.json")
 
-    # -- leases ------------------------------------------------------------------------------
-
-    def _generations(self, unit: str) -> list[int]:
-        folder = self.root / "leases" / unit
-        try:
-            names = os.listdir(folder)
-        except FileNotFoundError:
-            return []
-        return sorted(int(n[1:-5]) for n in names if n.startswith("g") and n.endswith(".json"))
-
-    def _create(self, unit: str, generation: int) -> Lease | None:
-        folder = self.root / "leases" / unit
-        folder.mkdir(parents=True, exist_ok=True)
-        path = folder / f"g{generation:06d}.json"
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            return None
-        info = {
-            "host": socket.gethostname(),
-            "pid": os.getpid(),
-            "time": time.time(),
-            "generation": generation,
-        }
-        with os.fdopen(fd, "w") as f:
-            json.dump(info, f)
-        return Lease(self, unit, generation, path)
+    # -- leases (see pvi_pipeline.leases) -------------------------------------------------------
 
     def claim(self, unit: str) -> Lease | None:
         """Claim `unit`, or take over its lease if that was not renewed for `timeout_s`.
@@ -139,59 +72,13 @@ class Ledger:
         Returns None if someone else holds it (or won the race). The caller must still check
         `is_done(unit)` after a successful claim: the unit may have been committed meanwhile.
         """
-        gens = self._generations(unit)
-        if not gens:
-            lease = self._create(unit, 0)
-            if lease is not None and lease.is_current():
-                return lease
-            return None
-        top = gens[-1]
-        try:
-            age = time.time() - os.stat(self.root / "leases" / unit / f"g{top:06d}.json").st_mtime
-        except FileNotFoundError:
-            return self.claim(unit) if self._generations(unit) != gens else None
-        if age < self.timeout_s and not self._holder_is_dead(unit, top):
-            return None
-        return self._create(unit, top + 1)
-
-    def _holder_is_dead(self, unit: str, generation: int) -> bool:
-        """True if the lease was taken on this host by a process that no longer exists (a killed
-        run on this machine is taken over at once instead of after `timeout_s`)."""
-        try:
-            info = read_json(self.root / "leases" / unit / f"g{generation:06d}.json")
-        except (FileNotFoundError, json.JSONDecodeError):
-            return False
-        if info.get("host") != socket.gethostname():
-            return False
-        try:
-            os.kill(int(info["pid"]), 0)
-        except ProcessLookupError:
-            return True
-        except (PermissionError, KeyError, ValueError):
-            return False
-        return False
+        return self.leases.claim(unit)
 
     def lease_info(self, unit: str) -> dict[str, Any] | None:
-        gens = self._generations(unit)
-        if not gens:
-            return None
-        path = self.root / "leases" / unit / f"g{gens[-1]:06d}.json"
-        try:
-            info = read_json(path)
-            info["age_s"] = time.time() - os.stat(path).st_mtime
-        except (FileNotFoundError, json.JSONDecodeError):
-            return None
-        info["stale"] = info["age_s"] >= self.timeout_s or self._holder_is_dead(unit, gens[-1])
-        return info
+        return self.leases.lease_info(unit)
 
     def claimed(self) -> dict[str, dict[str, Any]]:
-        folder = self.root / "leases"
-        out = {}
-        for unit in sorted(os.listdir(folder)) if folder.exists() else []:
-            info = self.lease_info(unit)
-            if info is not None:
-                out[unit] = info
-        return out
+        return self.leases.claimed()
 
     # -- markers -----------------------------------------------------------------------------
 

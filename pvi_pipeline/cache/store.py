@@ -107,7 +107,7 @@ class CacheStore:
                 shutil.rmtree(path)
             else:
                 store = cls.open(path, lease_timeout_s=lease_timeout_s)
-                store._check_fingerprint(layout.fingerprint())
+                store.check_layout(layout)
                 return store
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.parent / f".{path.name}.creating-{uuid.uuid4().hex[:12]}"
@@ -123,7 +123,7 @@ class CacheStore:
         except OSError:
             shutil.rmtree(tmp, ignore_errors=True)  # someone else created it first
             store = cls.open(path, lease_timeout_s=lease_timeout_s)
-            store._check_fingerprint(layout.fingerprint())
+            store.check_layout(layout)
             return store
         return cls(path, attrs, lease_timeout_s)
 
@@ -146,13 +146,19 @@ class CacheStore:
             )
         return cls(path, attrs, lease_timeout_s)
 
-    def _check_fingerprint(self, expected: str) -> None:
-        if self.fingerprint != expected:
-            raise UserError(
-                f"{self.path}: the store was made with other settings (fingerprint {self.fingerprint}, "
-                f"these settings give {expected}: datasets, encoders, window, anchor stride, dtype or codec "
-                "differ). Use another --out, or --overwrite to delete it and start again."
-            )
+    def check_layout(self, layout: CacheLayout) -> None:
+        """UserError naming what differs when `layout` (these settings) is not the store's."""
+        if self.fingerprint in (layout.fingerprint(), layout.fingerprint(with_roots=True)):
+            return
+        diffs = _differences(self.layout.identity_dict(), layout.identity_dict())
+        shown = "; ".join(f"{k}: store {a} vs now {b}" for k, a, b in diffs[:4])
+        more = f" (and {len(diffs) - 4} more)" if len(diffs) > 4 else ""
+        raise UserError(
+            f"{self.path}: the store was made with other settings (fingerprint {self.fingerprint}, "
+            f"these settings give {layout.fingerprint()}): {shown or 'layout'}{more}. "
+            "Use another --out for these settings, or the store's own settings to continue it; "
+            "only if this cache is no longer needed, --overwrite deletes it and starts again."
+        )
 
     # -- reading -----------------------------------------------------------------------------
 
@@ -479,3 +485,21 @@ def feature_spec_for(name: str, shape: tuple[int, ...], logical_dtype: str, sour
         large=source != "data",
         source=source,
     )
+
+
+def _differences(a: Any, b: Any, where: str = "") -> list[tuple[str, str, str]]:
+    """(dotted key, value in a, value in b) of every leaf where two JSON-like values differ."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b), key=str):
+            key = f"{where}.{k}" if where else str(k)
+            if k not in a or k not in b:
+                out.append((key, repr(a.get(k, "(none)")), repr(b.get(k, "(none)"))))
+            else:
+                out += _differences(a[k], b[k], key)
+        return out
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        return [
+            d for i, (x, y) in enumerate(zip(a, b, strict=True)) for d in _differences(x, y, f"{where}[{i}]")
+        ]
+    return [] if a == b else [(where, repr(a), repr(b))]

@@ -110,17 +110,27 @@ class CacheLayout(_Strict):
     compress: bool = False
     features: dict[str, FeatureSpec]
 
-    def fingerprint(self) -> str:
-        """sha256 (first 16 hex digits) of the canonical JSON of the layout.
+    def fingerprint(self, with_roots: bool = False) -> str:
+        """sha256 (first 16 hex digits) of the canonical JSON of the layout, paths left out.
 
-        Encoder `checkpoint` folders are left out: the weights are covered by each spec's
-        `identity`, and moving a checkpoint folder must not invalidate a cache.
+        Where things live is not what they are: the datasets are covered by their content
+        `identity` (so machines that mount shared storage at different paths work on one cache),
+        the encoder weights by each spec's `identity` (moving a checkpoint folder must not
+        invalidate a cache). `with_roots`: the fingerprint of stores made before 2026-12, which
+        included each dataset's absolute root (still accepted when such a store is reopened).
         """
+        blob = json.dumps(self.identity_dict(with_roots), sort_keys=True, default=str).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    def identity_dict(self, with_roots: bool = False) -> dict[str, Any]:
+        """The layout as the fingerprint sees it (location fields dropped)."""
         d = self.model_dump(mode="json")
         for spec in [*d["encoders"].values(), d["vlm"]]:
             spec.pop("checkpoint", None)
-        blob = json.dumps(d, sort_keys=True, default=str).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
+        if not with_roots:
+            for ds in d["datasets"]:
+                ds.pop("root", None)
+        return d
 
     @property
     def bytes_per_sample(self) -> int:

@@ -8,7 +8,8 @@
 
 Writes `runs/NAME/` (config.json, checkpoints/<step>/, metrics.jsonl, loss.png). Re-running with
 `--resume` continues exactly where the last complete checkpoint left off (on a finished run it
-says so and exits 0); SIGTERM / SIGUSR1 save a checkpoint and exit cleanly.
+says so and exits 0); SIGTERM / SIGUSR1 save a checkpoint and exit with code 75 (pre-empted:
+re-run with --resume), so `train && eval` never goes on with a partial model.
 """
 
 from __future__ import annotations
@@ -78,7 +79,7 @@ def command(
     """Train from the feature cache; checkpoints are atomic and --resume is exact."""
     from pydantic import ValidationError
 
-    from pvi_pipeline.errors import UserError
+    from pvi_pipeline.errors import Preempted, UserError
     from pvi_pipeline.schemas.run import TrainConfig
     from pvi_pipeline.training.session import train
 
@@ -122,4 +123,9 @@ def command(
         typer.echo(
             f"{out}: {state} at step {result.step}/{cfg.steps}; last loss {loss}; "
             f"{result.steps_per_s:.2f} steps/s; data wait {100 * result.data_wait_share:.1f}%"
+        )
+    if result.preempted:  # every rank: a partial model must not read as a finished one
+        raise Preempted(
+            f"{out}: stopped at step {result.step}/{cfg.steps} on a pre-emption signal; the checkpoint "
+            f"is saved; run the same command with --resume to continue"
         )

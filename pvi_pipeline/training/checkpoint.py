@@ -11,6 +11,7 @@ from __future__ import annotations
 import os
 import random
 import shutil
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -138,6 +139,33 @@ def last_checkpoint(ckpt_root: Path) -> Checkpoint | None:
             return Checkpoint(int(name), ckpt_root / name)
     found = list_checkpoints(ckpt_root)
     return found[-1] if found else None
+
+
+def newest_resumable(ckpt_root: Path) -> Checkpoint | None:
+    """For --resume: the newest checkpoint whose weights and training state both load.
+
+    A newer one that does not load (a truncated copy, a disk error) is named on stderr and
+    skipped; it stays on disk for inspection until the run saves that step again. None when the
+    run has no checkpoint yet (killed before the first); UserError when none of them loads.
+    """
+    found = list_checkpoints(ckpt_root)
+    for ckpt in reversed(found):
+        try:
+            ckpt.load_weights("cpu"), ckpt.load_training_state()
+        except Exception as err:  # noqa: BLE001 - any unreadable file means: try an older one
+            print(
+                f"warning: {ckpt.path}: cannot resume from it ({type(err).__name__}: {err}); "
+                "trying the previous checkpoint",
+                file=sys.stderr,
+            )
+            continue
+        return ckpt
+    if found:
+        raise UserError(
+            f"{ckpt_root}: none of the {len(found)} checkpoints loads (see the warnings above); "
+            "start the run again with --overwrite"
+        )
+    return None
 
 
 def require_checkpoint(path: Path) -> Checkpoint:

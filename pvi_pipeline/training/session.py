@@ -10,6 +10,7 @@ import os
 import random
 import shutil
 from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,10 +18,11 @@ import numpy as np
 import torch
 
 from pvi_pipeline.errors import UserError
+from pvi_pipeline.leases import OwnerLock
 from pvi_pipeline.schemas.cache import ENV_STATE_FEATURE
 from pvi_pipeline.schemas.run import AUX_METHODS, BaseRef, CacheRef, RunRecord, TrainConfig
 from pvi_pipeline.training import distributed
-from pvi_pipeline.training.checkpoint import last_checkpoint, require_checkpoint
+from pvi_pipeline.training.checkpoint import last_checkpoint, newest_resumable, require_checkpoint
 from pvi_pipeline.training.factory import (
     head_config_to_dict,
     load_groot_head,
@@ -428,6 +430,30 @@ def train(
     once (`already_complete`): re-invoking a finished run is a no-op, not an error.
     """
     out = Path(cfg.out)
+    # One writer per run directory: ranks of one torchrun job share rank 0's lock.
+    owner = OwnerLock(out, "train run") if int(os.environ.get("RANK", "0")) == 0 else nullcontext()
+    with owner:
+        return _train_owned(
+            cfg,
+            out,
+            resume=resume,
+            overwrite=overwrite,
+            device=device,
+            stop_after=stop_after,
+            progress=progress,
+        )
+
+
+def _train_owned(
+    cfg: TrainConfig,
+    out: Path,
+    *,
+    resume: bool,
+    overwrite: bool,
+    device: str | None,
+    stop_after: int | None,
+    progress: bool,
+) -> LoopResult:
     check_run_dir(out, resume, overwrite)
     stored = read_record(out) if resume else None
     if resume:
@@ -459,7 +485,7 @@ def train(
                 write_record(out, record)
         distributed.barrier(info)
         if resume:
-            resume_from = last_checkpoint(out / "checkpoints")  # None: killed before the first one
+            resume_from = newest_resumable(out / "checkpoints")  # None: killed before the first one
 
         built = build_policy(cfg, prepared, info.rank, dev)
         loader = make_loader(cfg, record, info)
