@@ -331,3 +331,84 @@ def test_waiting_for_every_write_gives_the_same_store(tmp_path, dataset, referen
     out = tmp_path / "sync.zarr"
     text, failed = run(_job([dataset], out), progress=False)
     assert failed == 0 and array_digests(out) == reference[1]
+
+
+# ---- one bad episode fails alone --------------------------------------------------------------
+
+
+def _rewrite_episode_rows(ds: Path, episode: int, edit) -> Path:
+    """Apply `edit(table) -> table` to the parquet rows of one episode (one file per episode)."""
+    import pyarrow.parquet as pq
+
+    (path,) = [
+        p
+        for p in sorted((ds / "data").rglob("*.parquet"))
+        if episode in set(pq.read_table(p, columns=["episode_index"]).column(0).to_pylist())
+    ]
+    pq.write_table(edit(pq.read_table(path)), path)
+    return path
+
+
+def _state_13(t):
+    import pyarrow as pa
+
+    i = t.schema.get_field_index("observation.state")
+    rows = [r[:13] for r in t.column(i).to_pylist()]
+    return t.set_column(i, "observation.state", pa.array(rows, type=pa.list_(pa.float32(), 13)))
+
+
+def _task_index_7(t):
+    import pyarrow as pa
+
+    i = t.schema.get_field_index("task_index")
+    return t.set_column(i, "task_index", pa.array([7] * t.num_rows, type=pa.int64()))
+
+
+BAD_EPISODES = {
+    "state of 13 dims": (_state_13, "observation.state", "not all of length 14"),
+    "no state column": (
+        lambda t: t.drop_columns(["observation.state"]),
+        "observation.state",
+        "column missing",
+    ),
+    "empty episode": (lambda t: t.slice(0, 0), "episode_index", "no rows"),
+    "task_index out of range": (_task_index_7, "task_index", "7 is not in the dataset's task table"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_EPISODES))
+def test_one_bad_episode_fails_alone(tmp_path, case):
+    """Each defect that used to crash the statistics (or pass unnoticed) now fails only its own
+    unit, naming file, episode and field; the other episodes are committed and the statistics
+    come from them alone."""
+    import numpy as np
+
+    from pvi_pipeline.data.lerobot import load_episode
+    from pvi_pipeline.data.stats import compute_stats
+
+    edit, field, reason = BAD_EPISODES[case]
+    ds = make_dataset(tmp_path / "ds", episodes=3, length=8)
+    bad_file = _rewrite_episode_rows(ds, 1, edit)
+    out = tmp_path / "c.zarr"
+    text, failed = run(_job([ds], out), progress=False)
+    assert failed == 1
+    store = CacheStore.open(out)
+    (why,) = [f["reason"] for f in store.ledger.failed().values()]
+    assert str(bad_file) in why and "episode 1" in why and repr(field) in why and reason in why
+    assert why in text  # the summary says which unit failed and why
+    assert sorted(u.id for u in store.units() if store.is_committed(u.id)) == ["00_000000", "00_000002"]
+    good = np.concatenate([load_episode(ds, e).state for e in (0, 2)])
+    assert np.allclose(store.stats["state"]["mean"], compute_stats(good)["mean"])
+
+
+def test_an_unknown_codebase_version_is_refused(tmp_path):
+    import json
+
+    ds = make_dataset(tmp_path / "ds", episodes=1, length=8)
+    info = json.loads((ds / "meta" / "info.json").read_text())
+    (ds / "meta" / "info.json").write_text(json.dumps(info | {"codebase_version": "v3.7-bogus"}))
+    with pytest.raises(
+        UserError, match=r"info\.json: field 'codebase_version': unsupported version 'v3\.7-bogus'"
+    ):
+        run(_job([ds], tmp_path / "c.zarr"), progress=False)
+    assert not (tmp_path / "c.zarr").exists()

@@ -243,9 +243,12 @@ def dataset_stats(infos: list[Any], env_state: bool = False) -> dict[str, dict[s
     every frame of every dataset.
 
     Computed by the coordinator from the parquet rows (no video decoded) before workers start,
-    so they are fixed in the root attributes. Episodes with NaN/inf rows are left out (their
-    units fail on their own, naming the field).
+    so they are fixed in the root attributes. Only good episodes count: one whose rows are
+    missing a column, have another width than info.json declares, hold NaN/inf or name a task
+    the dataset does not have is left out
+    here, and its unit fails on its own, naming the file, episode and field.
     """
+    import pyarrow as pa
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
@@ -255,20 +258,29 @@ def dataset_stats(infos: list[Any], env_state: bool = False) -> dict[str, dict[s
     parts: dict[str, list[np.ndarray]] = {k: [] for k in columns}
     for info in infos:
         wanted = set(info.episodes)
+        dims = {k: int(info.features.get(k, {}).get("shape", [0])[0]) for k in columns}
         for path in sorted((Path(info.root) / "data").rglob("*.parquet")):
-            table = pq.read_table(path, columns=[*parts, "episode_index"])
+            tasked = "task_index" in pq.read_schema(path).names  # optional: load_episode reads 0
+            try:
+                table = pq.read_table(path, columns=[*parts, "episode_index", *["task_index"] * tasked])
+            except (pa.ArrowInvalid, KeyError):  # a column missing from this file
+                continue
             eps = table.column("episode_index").to_numpy()
-            cols = {}
-            for key in parts:
-                flat = pc.list_flatten(table.column(key)).to_numpy(zero_copy_only=False)
-                cols[key] = flat.reshape(table.num_rows, -1).astype(np.float64)
             for ep in np.unique(eps):
-                rows = eps == ep
-                if int(ep) not in wanted:
+                rows = table.take(np.flatnonzero(eps == ep))
+                task = rows.column("task_index")[0].as_py() if tasked else 0
+                if int(ep) not in wanted or (info.tasks and task not in info.tasks):
                     continue
-                if all(np.isfinite(cols[k][rows]).all() for k in cols):
-                    for k in cols:
-                        parts[k].append(cols[k][rows])
+                values = {}
+                for key in parts:
+                    flat = pc.list_flatten(rows.column(key)).to_numpy(zero_copy_only=False)
+                    if flat.size != rows.num_rows * dims[key]:
+                        break
+                    values[key] = flat.reshape(rows.num_rows, dims[key]).astype(np.float64)
+                else:
+                    if all(np.isfinite(v).all() for v in values.values()):
+                        for k, v in values.items():
+                            parts[k].append(v)
     if not parts[OBS_STATE]:
         raise UserError(f"extract: no episode with finite state/action in {[str(i.root) for i in infos]}")
     names = {OBS_STATE: "state", ACTION: "action", OBS_ENV_STATE: ENV_STATE_FEATURE}

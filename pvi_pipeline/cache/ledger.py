@@ -21,23 +21,18 @@ import json
 import os
 import socket
 import time
-import uuid
 from pathlib import Path
 from typing import Any
 
+from pvi_pipeline import atomic
 from pvi_pipeline.leases import Lease, Leases
 
 LEDGER_DIR = "_ledger"
 
 
 def write_json_atomic(path: Path, data: Any) -> None:
-    """Write JSON through a temp file + fsync + os.replace: readers see the old or the new file."""
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=1, sort_keys=True, default=str)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """Ledger files: sorted keys, fsynced before the rename (a marker is the unit's commit)."""
+    atomic.write_json_atomic(path, data, indent=1, sort_keys=True, fsync=True)
 
 
 def read_json(path: Path) -> Any:

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from pvi_pipeline.atomic import replacing
 from pvi_pipeline.cache.ledger import LEDGER_DIR, Lease, Ledger
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas.cache import ENV_STATE_FEATURE, SCHEMA_VERSION, CacheLayout, FeatureSpec, UnitSpec
@@ -466,9 +467,8 @@ def _write_manifest(root: Path, markers: list[dict[str, Any]]):
         ]
     )
     table = pa.table(cols, schema=schema)
-    tmp = root / f".{MANIFEST}.{uuid.uuid4().hex}.tmp"
-    pq.write_table(table, tmp)
-    os.replace(tmp, root / MANIFEST)
+    with replacing(root / MANIFEST) as tmp:
+        pq.write_table(table, tmp)
     return table
 
 

@@ -6,12 +6,12 @@ Paths, default features, the `DatasetError` type and the small Arrow helpers bot
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pvi_pipeline.atomic import replacing, write_json_atomic  # noqa: F401 (the data layer's writers use fmt.write_json_atomic)
 from pvi_pipeline.errors import UserError
 
 V30 = "v3.0"
@@ -50,7 +50,8 @@ class DatasetError(UserError, ValueError):
         self.episode = episode
         self.field = field
         self.reason = reason
-        super().__init__(f"{self.file}: episode {episode}, field {field!r}: {reason}")
+        where = [f"episode {episode}"] * (episode is not None) + [f"field {field!r}"] * (field is not None)
+        super().__init__(": ".join([self.file, ", ".join(where), reason] if where else [self.file, reason]))
 
     def __reduce__(self):  # picklable across Dask/multiprocessing workers
         return (type(self), (self.file, self.episode, self.field, self.reason))
@@ -61,19 +62,9 @@ def chunk_file(position: int) -> tuple[int, int]:
     return position // CHUNKS_SIZE, position % CHUNKS_SIZE
 
 
-def write_json_atomic(path: Path, obj) -> None:
-    """Write JSON to a temporary sibling and rename it into place (readers never see half a file)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False))
-    os.replace(tmp, path)
-
-
 def write_parquet_atomic(path: Path, table: pa.Table) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    pq.write_table(table, tmp, compression="snappy", use_dictionary=True)
-    os.replace(tmp, path)
+    with replacing(path) as tmp:
+        pq.write_table(table, tmp, compression="snappy", use_dictionary=True)
 
 
 def tasks_table(tasks: list[str]) -> pa.Table:

@@ -219,10 +219,10 @@ def open_dataset(path: str | Path) -> DatasetInfo:
     version = str(info["codebase_version"])
     features = info["features"]
     video_keys = [k for k, f in features.items() if f.get("dtype") == "video"]
-    if version.startswith("v3"):
+    if version == "v3.0":
         tasks = _tasks_v30(root)
         locs = _locations_v30(root, info, video_keys)
-    elif version.startswith("v2"):
+    elif version in ("v2.0", "v2.1"):
         tasks = {int(r["task_index"]): r["task"] for r in _read_jsonl(root / "meta" / "tasks.jsonl")}
         locs = _locations_v21(root, info, video_keys)
     else:
@@ -230,7 +230,7 @@ def open_dataset(path: str | Path) -> DatasetInfo:
             root / "meta" / "info.json",
             None,
             "codebase_version",
-            f"unsupported version {version!r} (v2.1 or v3.0)",
+            f"unsupported version {version!r} (this reader knows v2.0, v2.1 and v3.0)",
         )
     seeds: dict[int, int] = {}
     seeds_path = root / fmt.SEEDS_FILE
@@ -342,6 +342,10 @@ def load_episode(
         raise DatasetError(dpath, ep, "timestamp", f"not strictly increasing at frame {bad}")
 
     task_index = int(table.column("task_index")[0].as_py()) if "task_index" in table.column_names else 0
+    if info.tasks and task_index not in info.tasks:
+        raise DatasetError(
+            dpath, ep, "task_index", f"{task_index} is not in the dataset's task table {sorted(info.tasks)}"
+        )
     task = info.tasks.get(task_index, loc.tasks[0] if loc.tasks else "")
 
     frames: dict[str, np.ndarray] = {}

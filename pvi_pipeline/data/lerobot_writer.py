@@ -31,6 +31,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pvi_pipeline.atomic import replacing
 from pvi_pipeline.data import lerobot_format as fmt
 from pvi_pipeline.data.lerobot_format import DatasetError
 from pvi_pipeline.data.stats import compute_stats, image_stats, merge_image_stats
@@ -281,9 +282,8 @@ class LeRobotWriter:
         for view in self.schema.views:
             key = image_key(view)
             final = self.root / fmt.VIDEO_PATH_V30.format(video_key=key, chunk_index=chunk, file_index=file)
-            tmp = final.with_name(f".{final.name}.tmp")
-            write_video(tmp, frames[view], fps, self.schema.video)
-            tmp.replace(final)
+            with replacing(final) as tmp:
+                write_video(tmp, frames[view], fps, self.schema.video)
             videos[key] = {
                 "chunk_index": chunk,
                 "file_index": file,

@@ -16,13 +16,13 @@ actions = run.policy.sample(batch, steps=4)      # [B, horizon, action_dim], nor
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from pvi_pipeline.atomic import write_text_atomic
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas.run import RunRecord
 from pvi_pipeline.training.checkpoint import Checkpoint, last_checkpoint, require_checkpoint
@@ -48,9 +48,7 @@ def read_record(run_dir: str | Path) -> RunRecord:
 
 
 def write_record(run_dir: Path, record: RunRecord) -> None:
-    tmp = run_dir / f".{CONFIG_FILE}.tmp"
-    tmp.write_text(json.dumps(record.model_dump(mode="json"), indent=2) + "\n")
-    os.replace(tmp, run_dir / CONFIG_FILE)
+    write_text_atomic(run_dir / CONFIG_FILE, json.dumps(record.model_dump(mode="json"), indent=2) + "\n")
 
 
 @dataclass
