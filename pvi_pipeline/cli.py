@@ -32,6 +32,7 @@ COMMANDS: list[tuple[str, str]] = [
     ("extract", "extract"),
     ("train", "train"),
     ("eval", "eval"),
+    ("serve", "serve"),
     ("report", "report"),
     ("params", "params"),
     ("status", "status"),

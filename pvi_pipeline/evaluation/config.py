@@ -17,7 +17,8 @@ EVAL_CONFIG_FILE = "eval_config.json"
 DEFAULT_ACTION_STEPS = 8
 
 # Fields that only change how the work is run, not its results: they may differ on resume.
-_EXECUTION_FIELDS = {"workers", "scheduler", "episodes", "progress"}
+# `server` too: a served run gives the actions an in-process one gives (tests/test_serve.py).
+_EXECUTION_FIELDS = {"workers", "scheduler", "episodes", "progress", "server"}
 
 
 class EvalConfig(BaseModel):
@@ -45,6 +46,9 @@ class EvalConfig(BaseModel):
     workers: int = Field(1, ge=1, description="local worker processes")
     scheduler: str | None = Field(None, description="Dask scheduler address (tcp://host:port)")
     device: str = Field("cpu", description="torch device of the policy")
+    server: str | None = Field(
+        None, description="policy server URL (ws://HOST:PORT, `pvi-pipeline serve`) serving `run`"
+    )
     progress: bool = Field(True, description="show a tqdm progress bar")
 
     @model_validator(mode="after")
@@ -53,6 +57,8 @@ class EvalConfig(BaseModel):
             raise ValueError("give --run RUN_DIR, or --policy expert|zero|random|jitter for a sanity policy")
         if self.policy != "run" and self.run:
             raise ValueError(f"--run and --policy {self.policy} are exclusive")
+        if self.policy != "run" and self.server:
+            raise ValueError(f"--server and --policy {self.policy} are exclusive")
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"tasks listed twice: {self.tasks}")
         return self

@@ -58,7 +58,7 @@ def resolve(cfg: EvalConfig) -> dict:
     if cfg.policy == "run":
         from pvi_pipeline.evaluation.run_info import describe_run
 
-        info = describe_run(cfg.run)
+        info = describe_run(cfg.run) if not cfg.server else _served_run_info(cfg)
         facts.update(method=info.method, training_tasks=info.training_tasks, run=str(Path(cfg.run).resolve()))
         image_size = image_size or info.image_size
         demo_seeds = info.demo_seeds
@@ -68,6 +68,19 @@ def resolve(cfg: EvalConfig) -> dict:
     check_disjoint(rollout_seeds(cfg.seed, cfg.episodes), demo_seeds)
     facts["demo_seeds_checked"] = len(demo_seeds)
     return facts
+
+
+def _served_run_info(cfg: EvalConfig):
+    """The RunInfo a policy server reports, after checking that it serves `cfg.run`."""
+    from pvi_pipeline.serve.client import fetch_metadata, run_info
+
+    meta = fetch_metadata(cfg.server)
+    if Path(meta["run_dir"]) != Path(cfg.run).resolve():
+        raise UserError(
+            f"--server {cfg.server} serves run {meta['run_dir']}, not --run {cfg.run}; "
+            f"leave out --run to evaluate the served run"
+        )
+    return run_info(meta)
 
 
 def _is_training_task(spec, training_tasks: list[str] | None) -> bool:
@@ -113,6 +126,10 @@ _WORKERS: dict[str, _WorkerState] = {}
 def make_policy(cfg: EvalConfig, facts: dict):
     from pvi_pipeline.evaluation.policies import SANITY_POLICIES
 
+    if cfg.server:
+        from pvi_pipeline.serve.client import RemotePolicy
+
+        return RemotePolicy(cfg.server, action_steps=cfg.action_steps, sample_steps=cfg.sample_steps)
     if cfg.policy == "run":
         from pvi_pipeline.evaluation.runtime import RunPolicy
 

@@ -16,6 +16,7 @@ steps, and the first `action_steps` actions (unnormalized) are executed before p
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -71,22 +72,36 @@ def step_timestamp(t: int, fps: float) -> float:
 
 
 def online_features(
-    history: FrameHistory, t: int, encoders: list, vlm, window_spec, instruction: str
+    history: FrameHistory, t: int, encoders: list, vlm, window_spec, instruction: str, timing=None
 ) -> dict[str, torch.Tensor]:
     """Features of anchor step `t` from the history: {enc.name: [1, N, d_E]}, and with a VLM
-    `vl_embs` [1, S, D] + `vl_mask` [1, S]. The batch-of-one analogue of extract's loop body."""
+    `vl_embs` [1, S, D] + `vl_mask` [1, S]. The batch-of-one analogue of extract's loop body.
+
+    timing: a dict that, when given, receives the wall seconds of the aux encoders (window gather
+    included) as "encoders_s" and of the VLM as "vlm_s" (`pvi-pipeline serve` reports them)."""
     from pvi_pipeline.data.windows import window_frame_indices
 
+    start = time.perf_counter()
     idx = window_frame_indices(np.asarray(history.timestamps, dtype=np.float32), t, window_spec)  # [T]
     out: dict[str, torch.Tensor] = {}
     if encoders:
         clip = torch.from_numpy(np.ascontiguousarray(history.clip(idx)[None]))  # [1, V, T, H, W, 3]
         for enc in encoders:
             out[enc.name] = enc.encode(clip)  # [1, N, d_E]
+    middle = _synced_clock(timing)
     if vlm is not None:
         current = torch.from_numpy(np.ascontiguousarray(history.clip([t])[:, 0][None]))  # [1, V, H, W, 3]
         out[keys.B_VL_EMBS], out[keys.B_VL_MASK] = vlm.encode(current, [instruction])
+    if timing is not None:
+        timing["encoders_s"], timing["vlm_s"] = middle - start, _synced_clock(timing) - middle
     return out
+
+
+def _synced_clock(timing) -> float:
+    """perf_counter after the queued GPU work, when timings are wanted (CUDA kernels run async)."""
+    if timing is not None and torch.cuda.is_available():
+        torch.cuda.synchronize()
+    return time.perf_counter()
 
 
 def _encoder_source(spec: dict, name: str, recorded_in: str) -> tuple[str, str | None]:
@@ -198,6 +213,24 @@ class RunPolicy:
         policy.env_state_dim = int(run.config["head"].get("env_state_dim", 0))
         return policy
 
+    def session(self, *, action_steps: int | None = None, sample_steps: int | None = None) -> RunPolicy:
+        """A fresh policy sharing this one's loaded model, encoders, VLM and stats, with its own
+        history, action queue, sampler generator and `plan_s` (call `reset` before `act`).
+        `pvi-pipeline serve` keeps one per client; the shared modules are only read."""
+        other = type(self)(
+            self.policy,
+            self.stats,
+            self.window,
+            self.encoders,
+            self.vlm,
+            action_steps=action_steps or self.action_steps,
+            sample_steps=sample_steps or self.sample_steps,
+            name=self.name,
+            device=str(self.device),
+        )
+        other.env_state_dim = self.env_state_dim
+        return other
+
     def reset(self, env, task, seed: int) -> None:
         self.history = FrameHistory(
             fps=env.fps, lookback_s=(self.window.num_frames - 1) / self.window.sample_fps
@@ -233,11 +266,14 @@ class RunPolicy:
             self.queue = list(self.plan(obs, t))
         return self.queue.pop(0)
 
-    def batch(self, obs: dict, t: int) -> dict:
-        """The policy input for step t, keyed and shaped as the cache loader's batches (B = 1)."""
+    def batch(self, obs: dict, t: int, timing: dict | None = None) -> dict:
+        """The policy input for step t, keyed and shaped as the cache loader's batches (B = 1).
+        timing: see `online_features`."""
         from pvi_pipeline.data.stats import normalize
 
-        feats = online_features(self.history, t, self.encoders, self.vlm, self.window, obs["instruction"])
+        feats = online_features(
+            self.history, t, self.encoders, self.vlm, self.window, obs["instruction"], timing=timing
+        )
         state = normalize(np.asarray(obs["state"], dtype=np.float32)[None], self.stats["state"])  # [1, S]
         batch = {
             keys.B_STATE: torch.as_tensor(np.asarray(state, dtype=np.float32), device=self.device),
@@ -260,15 +296,20 @@ class RunPolicy:
 
     @torch.no_grad()
     def plan(self, obs: dict, t: int) -> np.ndarray:
-        """float32 [action_steps, A]: the first actions of a freshly sampled chunk, unnormalized."""
-        import time
+        """float32 [action_steps, A]: the first actions of a freshly sampled chunk, unnormalized.
 
+        Sets `last_timing`: wall seconds of the aux encoders, the VLM and the action head
+        (state normalization, K Euler steps, unnormalize) and their total "plan_s"."""
         from pvi_pipeline.data.stats import unnormalize
 
-        start = time.perf_counter()
-        chunk = self.policy.sample(
-            self.batch(obs, t), steps=self.sample_steps, generator=self.generator
-        )  # [1, H, A]
+        start, timing = time.perf_counter(), {}
+        batch = self.batch(obs, t, timing=timing)
+        chunk = self.policy.sample(batch, steps=self.sample_steps, generator=self.generator)  # [1, H, A]
         actions = unnormalize(chunk[0].float().cpu().numpy(), self.stats["action"])
-        self.plan_s.append(time.perf_counter() - start)
+        end = time.perf_counter()
+        # Everything but the features (state normalization inside batch() too) is the head's.
+        timing["action_head_s"] = end - start - timing["encoders_s"] - timing["vlm_s"]
+        timing["plan_s"] = end - start
+        self.last_timing = timing
+        self.plan_s.append(end - start)
         return np.asarray(actions[: self.action_steps], dtype=np.float32)

@@ -4,10 +4,12 @@
     pvi-pipeline eval --policy expert --task transfer_cube --episodes 10 --out evals/expert --workers 2
     pvi-pipeline eval --policy jitter --task press_button --episodes 100 --out evals/jitter
     pvi-pipeline eval --run runs/pvi --task transfer_cube --out evals/pvi --scheduler tcp://10.0.0.1:8786
+    pvi-pipeline eval --server ws://127.0.0.1:8765 --task transfer_cube --out evals/pvi  # `pvi-pipeline serve`
 
 Writes OUT/eval_config.json, OUT/rollouts.parquet (task, seed, success, steps, time_s, ... one row
 per rollout), OUT/eval_info.json (LeRobot's layout) and OUT/videos/<group>_<task>/eval_episode_<i>.mp4.
-Re-running the same command resumes: finished rollouts are skipped.
+Re-running the same command resumes: finished rollouts are skipped. With --server the rollouts run
+here and the policy on the server (same actions as in-process; the run is the one it serves).
 """
 
 from __future__ import annotations
@@ -58,6 +60,9 @@ def command(
         None, "--image-size", help="Camera HxW (default: the training dataset's)."
     ),
     device: str = typer.Option("cpu", "--device", help="Torch device of the policy."),
+    server: str = typer.Option(
+        None, "--server", help="Policy server URL (ws://HOST:PORT of `pvi-pipeline serve`) instead of --run."
+    ),
 ) -> None:
     """Evaluate a run (or the expert / zero / random / jitter sanity policy) in closed loop."""
     from pydantic import ValidationError
@@ -65,6 +70,10 @@ def command(
     from pvi_pipeline.evaluation.config import DEFAULT_ACTION_STEPS, EvalConfig
     from pvi_pipeline.evaluation.runner import run_eval
 
+    if server and not policy and not run:  # the run the server serves (its folder as the server sees it)
+        from pvi_pipeline.serve.client import fetch_metadata
+
+        run = Path(fetch_metadata(server)["run_dir"])
     try:
         cfg = EvalConfig(
             out=str(out),
@@ -81,6 +90,7 @@ def command(
             videos=videos,
             image_size=_image_size(image_size),
             device=device,
+            server=server,
         )
     except ValidationError as err:
         raise UserError(f"eval options: {'; '.join(e['msg'] for e in err.errors())}") from None

@@ -1,0 +1,203 @@
+"""The policy server behind `pvi-pipeline serve`: one loaded run, one session per connection.
+
+    with PolicyServer.from_run("runs/pvi", port=0) as server:   # port 0: a free port
+        server.start()                                          # or serve_forever() in this thread
+        print(server.url)                                       # ws://127.0.0.1:PORT
+
+The run and its frozen encoders are loaded once (`RunPolicy.from_run`: the encoder identities are
+checked against the run's records, as eval checks them). Each websocket connection is handled in
+its own thread and gets a `Session`; planning takes the model lock, so sessions never run the
+shared modules at the same time and each session's actions are those it would get alone.
+See `docs/user_guide.md` ("Serving a policy") for the protocol.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from pathlib import Path
+
+from pvi_pipeline.errors import UserError
+from pvi_pipeline.serve.session import Session
+from pvi_pipeline.serve.wire import MAX_MESSAGE_BYTES, PROTOCOL_VERSION, WireError, pack, unpack
+
+log = logging.getLogger("pvi_pipeline.serve")
+
+# Close code of a session that sent nothing for `session_timeout_s` (4000-4999: the application's).
+IDLE_CLOSE_CODE = 4408
+DEFAULT_SESSION_TIMEOUT_S = 300.0
+
+
+def _dataset_views(roots: list[str]) -> list[str] | None:
+    """Camera names of the first training dataset found on disk, in the stacking order."""
+    from pvi_pipeline.schemas.keys import IMAGE_PREFIX, view_order
+
+    for root in roots:
+        info = Path(root) / "meta" / "info.json"
+        if info.is_file():
+            features = json.loads(info.read_text()).get("features", {})
+            views = [k[len(IMAGE_PREFIX) :] for k in features if k.startswith(IMAGE_PREFIX)]
+            if views:
+                return view_order(views)
+    return None
+
+
+def run_metadata(run_dir: str | Path, policy) -> dict:
+    """What a client needs to know before its first request (sent on every connect).
+
+    views: the cameras the run was trained on (the sim's, when its datasets are not on disk);
+    image_size: [H, W] of the training frames, or None; fps: the training datasets' rate,
+    the default control rate of a reset; demo_seeds: the seeds of the training demos (eval keeps
+    its rollout seeds apart from them)."""
+    from pvi_pipeline.cache import CacheStore
+    from pvi_pipeline.evaluation.run_info import describe_run, read_run_record
+    from pvi_pipeline.schemas.keys import VIEWS
+
+    info = describe_run(run_dir)
+    record = read_run_record(run_dir)
+    fps = None
+    for ref in record.get("caches", []):
+        datasets = CacheStore.open(ref["path"]).layout.datasets
+        fps = fps or (datasets[0].fps if datasets else None)
+    return {
+        "type": "metadata",
+        "protocol": PROTOCOL_VERSION,
+        "run": policy.name,
+        "run_dir": str(Path(run_dir).resolve()),
+        "method": info.method,
+        "training_tasks": info.training_tasks,
+        "demo_seeds": sorted(info.demo_seeds),
+        "views": _dataset_views(info.datasets) or list(VIEWS),
+        "image_size": list(info.image_size) if info.image_size else None,
+        "fps": float(fps or 50.0),
+        "state_dim": len(policy.stats["state"]["min"]),
+        "action_dim": len(policy.stats["action"]["min"]),
+        "env_state_dim": int(policy.env_state_dim),
+        "action_horizon": int(policy.window.action_horizon),
+        "action_steps": int(policy.action_steps),
+        "sample_steps": int(policy.sample_steps),
+        "encoders": [enc.name for enc in policy.encoders],
+        "vlm": policy.vlm is not None,
+        "device": str(policy.device),
+    }
+
+
+class PolicyServer:
+    """A websocket server answering reset / act / metadata requests for one loaded `RunPolicy`."""
+
+    def __init__(
+        self,
+        policy,
+        metadata: dict,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        session_timeout_s: float = DEFAULT_SESSION_TIMEOUT_S,
+    ):
+        from websockets.sync.server import serve
+
+        self.policy, self.session_timeout_s = policy, float(session_timeout_s)
+        self.metadata = {**metadata, "session_timeout_s": self.session_timeout_s}
+        self.model_lock = threading.Lock()
+        self.sessions_opened = 0
+        self._count_lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        try:
+            # No permessage-deflate: camera frames barely compress and deflate costs milliseconds.
+            self._server = serve(self._handle, host, port, compression=None, max_size=MAX_MESSAGE_BYTES)
+        except OSError as err:
+            raise UserError(f"serve: cannot listen on {host}:{port} ({err}); pick another --port") from None
+        bound_host, bound_port = self._server.socket.getsockname()[:2]
+        bound_host = f"[{bound_host}]" if ":" in bound_host else bound_host  # IPv6
+        self.url = f"ws://{bound_host}:{bound_port}"  # port 0 asks the OS for a free one
+
+    @classmethod
+    def from_run(
+        cls,
+        run_dir: str | Path,
+        *,
+        action_steps: int,
+        sample_steps: int = 4,
+        device: str = "cpu",
+        host: str = "127.0.0.1",
+        port: int = 0,
+        session_timeout_s: float = DEFAULT_SESSION_TIMEOUT_S,
+    ) -> PolicyServer:
+        from pvi_pipeline.evaluation.runtime import RunPolicy
+
+        policy = RunPolicy.from_run(
+            run_dir, action_steps=action_steps, sample_steps=sample_steps, device=device
+        )
+        return cls(
+            policy, run_metadata(run_dir, policy), host=host, port=port, session_timeout_s=session_timeout_s
+        )
+
+    def serve_forever(self) -> None:
+        self._server.serve_forever()
+
+    def start(self) -> PolicyServer:
+        """Serve from a background thread (tests, notebooks); `shutdown` stops it."""
+        self._thread = threading.Thread(target=self.serve_forever, name="pvi-serve", daemon=True)
+        self._thread.start()
+        return self
+
+    def shutdown(self) -> None:
+        """Stop accepting, close open sessions (code 1001, going away), wait for their handlers."""
+        self._server.shutdown()
+        if self._thread is not None:
+            self._thread.join()
+
+    def __enter__(self) -> PolicyServer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.shutdown()
+
+    # --- one connection ------------------------------------------------------------------------
+
+    def _handle(self, ws) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        with self._count_lock:
+            self.sessions_opened += 1
+            number = self.sessions_opened
+        peer = ws.remote_address
+        log.info("session %d from %s opened", number, peer)
+        session = Session(self.policy, self.metadata, self.model_lock)
+        requests = 0
+        try:
+            ws.send(pack(self.metadata))
+            while True:
+                try:
+                    frame = ws.recv(timeout=self.session_timeout_s)
+                except TimeoutError:
+                    reason = f"idle for more than {self.session_timeout_s:g} s"
+                    log.info("session %d: %s, closing", number, reason)
+                    ws.close(IDLE_CLOSE_CODE, reason)
+                    return
+                requests += 1
+                ws.send(pack(self._answer(session, frame, time.perf_counter())))
+        except ConnectionClosed:
+            pass
+        finally:
+            log.info("session %d closed after %d requests", number, requests)
+
+    def _answer(self, session: Session, frame, received_at: float) -> dict:
+        """The reply to one frame: its answer, or {"type": "error", "message": ...}."""
+        try:
+            msg = unpack(frame)
+            kind = msg["type"]
+            if kind == "act":
+                return session.act(msg, received_at)
+            if kind == "reset":
+                return session.reset(msg)
+            if kind == "metadata":
+                return self.metadata
+            raise WireError(f"message type {kind!r}: expected one of act, reset, metadata")
+        except UserError as err:
+            return {"type": "error", "message": str(err)}
+        except Exception as err:  # a bug or a failing model: report it, keep serving
+            log.exception("request failed")
+            return {"type": "error", "message": f"internal error ({type(err).__name__}: {err}); send a reset"}
