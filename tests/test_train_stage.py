@@ -210,6 +210,25 @@ def test_second_writer_on_one_run_dir_is_refused(demo_cache, tmp_path):
     assert not (tmp_path / ".shared.lock").exists()  # released and cleaned
 
 
+@pytest.mark.parametrize("method", ["base", "pvi"])
+def test_two_thread_runs_are_identical(demo_cache, tmp_path, tmp_path_factory, method):
+    """The same run twice at 2 torch threads gives the same bits. Indexing per-embodiment weights
+    (W[cat_ids]) made them drift apart by ~1e-7 from step 10 under load: its backward's CPU
+    scatter-add sums in thread-timing order."""
+    init = {"init": str(shared_base_run(tmp_path_factory))} if method == "pvi" else {}
+    runs = []
+    for name in ("a", "b"):
+        cfg = _cfg(demo_cache, tmp_path / name, method=method, steps=12, checkpoint_every=12,
+                   batch_size=16, torch_threads=2, **init)  # fmt: skip
+        train(cfg, progress=False)
+        runs.append(_weights(tmp_path / name))
+    a, b = runs
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert [r["loss"] for r in read_metrics(tmp_path / "a")] == [
+        r["loss"] for r in read_metrics(tmp_path / "b")
+    ]
+
+
 def test_resume_skips_a_truncated_checkpoint(demo_cache, tmp_path, capsys):
     """A torn training_state.pt in the newest checkpoint: --resume says so and continues from the
     previous intact one, ending where an uninterrupted run ends."""

@@ -22,7 +22,13 @@ class CategorySpecificLinear(nn.Module):
 
     def forward(self, x: Tensor, cat_ids: Tensor) -> Tensor:
         """x [B, T, in], cat_ids [B] long -> [B, T, out]."""
-        return torch.bmm(x, self.W[cat_ids]) + self.b[cat_ids].unsqueeze(1)
+        # Each sample's W and b are picked by a one-hot matmul, not by W[cat_ids]: indexing's
+        # backward is a scatter-add whose CPU kernel sums in thread-timing order (identical
+        # 2-thread runs drifted apart by ~1e-7 from step 10). A matmul sums in a fixed order,
+        # and 1 * w + 0 * others is w, so the forward values are the same bits.
+        onehot = F.one_hot(cat_ids, self.W.shape[0]).to(self.W.dtype)  # [B, C]
+        weight = (onehot @ self.W.flatten(1)).view(-1, *self.W.shape[1:])  # [B, in, out]
+        return torch.bmm(x, weight.to(x.dtype)) + (onehot @ self.b).to(x.dtype).unsqueeze(1)
 
 
 class CategorySpecificMLP(nn.Module):
