@@ -157,3 +157,40 @@ def test_rendering_only_the_frames_windows_use_gives_the_same_rollout(runs, run_
     env.close()
     assert result.steps == 40 and np.array_equal(np.stack(actions), every_frame)
     assert 0 < sum(rendered) <= most * len(rendered), sum(rendered)
+
+
+def test_a_resumed_eval_never_mixes_weights(runs, tmp_path):
+    """eval_config.json records the checkpoint step and weights hash; once the run has trained on,
+    resuming the folder is refused (rollouts of two models would be mixed) until --overwrite
+    starts over from the new weights. A second eval on the folder is refused while one holds it;
+    its files are readable by the team (not mkstemp's 0600)."""
+    import stat
+
+    from pvi_pipeline.leases import OwnerLock
+    from pvi_pipeline.schemas.run import TrainConfig
+    from pvi_pipeline.training.session import train
+
+    root, base, _ = runs
+    cache = json.loads((base / "config.json").read_text())["caches"][0]["path"]
+    run = tmp_path / "run"
+    tcfg = TrainConfig(caches=[cache], method="base", out=str(run), steps=4, batch_size=4,
+                       checkpoint_every=2, log_every=1, seed=0)  # fmt: skip
+    train(tcfg, stop_after=2, progress=False, device="cpu")
+    cfg = EvalConfig(out=str(tmp_path / "ev"), run=str(run), tasks=[helpers.TASK], episodes=2, seed=3,
+                     max_steps=8, videos=1, progress=False)  # fmt: skip
+    run_eval(cfg)
+    saved = json.loads((tmp_path / "ev" / "eval_config.json").read_text())["checkpoint"]
+    assert saved["step"] == 2 and len(saved["weights_sha256"]) == 16
+    written = [p for p in (tmp_path / "ev").rglob("*") if p.is_file()]
+    assert written and all(stat.S_IMODE(p.stat().st_mode) & 0o044 for p in written)
+
+    with OwnerLock(tmp_path / "ev", "eval"), pytest.raises(UserError, match="another eval is writing"):
+        run_eval(cfg)
+
+    train(tcfg, resume=True, progress=False, device="cpu")  # the run trains on to step 4
+    more = cfg.model_copy(update={"episodes": 3})
+    with pytest.raises(UserError, match="step 2 .* now holds step 4 .* --overwrite"):
+        run_eval(more)
+    result = run_eval(more, overwrite=True)
+    assert result.ran == 3  # nothing kept from the step-2 weights
+    assert json.loads((tmp_path / "ev" / "eval_config.json").read_text())["checkpoint"]["step"] == 4

@@ -8,6 +8,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from pvi_pipeline.atomic import write_json_atomic
 from pvi_pipeline.errors import UserError
 
 EVAL_CONFIG_FILE = "eval_config.json"
@@ -87,10 +88,15 @@ def save_or_check_config(cfg: EvalConfig, extra: dict) -> None:
         if diff:
             changes = ", ".join(f"{k}: {old_cfg.get(k)!r} -> {new['config'].get(k)!r}" for k in diff)
             raise UserError(f"{path}: this folder holds a different eval ({changes}); use another --out")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(new, indent=2))
-    tmp.replace(path)
+        was, now = old.get("checkpoint"), new.get("checkpoint")
+        if was and was != now:  # the run trained on (or was replaced) since these rollouts
+            raise UserError(
+                f"{path}: its rollouts come from step {was['step']} (weights {was['weights_sha256']}) of "
+                f"run {cfg.run}, which now holds step {now and now['step']} (weights "
+                f"{now and now['weights_sha256']}); resuming would mix two models. Evaluate the new weights "
+                "in another --out, or pass --overwrite to discard these rollouts and start over"
+            )
+    write_json_atomic(path, new)
 
 
 def load_eval_config(out_dir: str | Path) -> dict:

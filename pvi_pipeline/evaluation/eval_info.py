@@ -9,12 +9,11 @@ sparse terminal reward (1.0 on success, else 0.0). Added fields are marked in th
 
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 
 import pyarrow as pa
 
+from pvi_pipeline.atomic import write_json_atomic
 from pvi_pipeline.evaluation.wilson import wilson_interval
 
 EVAL_INFO_FILE = "eval_info.json"
@@ -88,7 +87,5 @@ def build_eval_info(table: pa.Table, task_groups: dict[str, str], eval_s: float)
 def write_eval_info(out_dir: str | Path, info: dict) -> Path:
     """Atomic write of `<out>/eval_info.json`."""
     path = Path(out_dir) / EVAL_INFO_FILE
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(info, indent=2))
-    os.replace(tmp, path)
+    write_json_atomic(path, info)
     return path

@@ -9,15 +9,14 @@ uninterrupted one give the same table (up to the wall-clock `time_s` column).
 
 from __future__ import annotations
 
-import os
 import re
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pvi_pipeline.atomic import replacing
 from pvi_pipeline.errors import UserError
 
 PARTS_DIR = "rollouts_parts"
@@ -63,15 +62,9 @@ def _part_name(task: str, episode_ix: int) -> str:
 
 
 def _atomic_write_table(table: pa.Table, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    # not tempfile.mkstemp: its 0600 files are unreadable to a team sharing the folder
+    with replacing(path) as tmp:
         pq.write_table(table, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_part(out_dir: str | Path, record: RolloutRecord) -> Path:

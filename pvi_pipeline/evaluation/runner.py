@@ -12,15 +12,18 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from pvi_pipeline.atomic import replacing
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.evaluation import rollouts as rollouts_io
 from pvi_pipeline.evaluation.config import EvalConfig, save_or_check_config
 from pvi_pipeline.evaluation.eval_info import build_eval_info, write_eval_info
 from pvi_pipeline.evaluation.seeds import check_disjoint, rollout_seeds
+from pvi_pipeline.leases import OwnerLock
 
 DEFAULT_IMAGE_SIZE = (240, 320)
 
@@ -58,8 +61,17 @@ def resolve(cfg: EvalConfig) -> dict:
     if cfg.policy == "run":
         from pvi_pipeline.evaluation.run_info import describe_run
 
-        info = describe_run(cfg.run) if not cfg.server else _served_run_info(cfg)
+        if cfg.server:
+            from pvi_pipeline.serve.client import run_info
+
+            meta = _served_metadata(cfg)
+            info, checkpoint = run_info(meta), meta.get("checkpoint")
+        else:
+            from pvi_pipeline.training.checkpoint import require_checkpoint
+
+            info, checkpoint = describe_run(cfg.run), require_checkpoint(Path(cfg.run)).identity()
         facts.update(method=info.method, training_tasks=info.training_tasks, run=str(Path(cfg.run).resolve()))
+        facts["checkpoint"] = checkpoint  # the weights every rollout of this folder comes from
         image_size = image_size or info.image_size
         demo_seeds = info.demo_seeds
     facts["image_size"] = list(image_size or DEFAULT_IMAGE_SIZE)
@@ -70,9 +82,9 @@ def resolve(cfg: EvalConfig) -> dict:
     return facts
 
 
-def _served_run_info(cfg: EvalConfig):
-    """The RunInfo a policy server reports, after checking that it serves `cfg.run`."""
-    from pvi_pipeline.serve.client import fetch_metadata, run_info
+def _served_metadata(cfg: EvalConfig) -> dict:
+    """The metadata a policy server reports, after checking that it serves `cfg.run`."""
+    from pvi_pipeline.serve.client import fetch_metadata
 
     meta = fetch_metadata(cfg.server)
     if Path(meta["run_dir"]) != Path(cfg.run).resolve():
@@ -80,7 +92,7 @@ def _served_run_info(cfg: EvalConfig):
             f"--server {cfg.server} serves run {meta['run_dir']}, not --run {cfg.run}; "
             f"leave out --run to evaluate the served run"
         )
-    return run_info(meta)
+    return meta
 
 
 def _is_training_task(spec, training_tasks: list[str] | None) -> bool:
@@ -129,14 +141,33 @@ def make_policy(cfg: EvalConfig, facts: dict):
     if cfg.server:
         from pvi_pipeline.serve.client import RemotePolicy
 
-        return RemotePolicy(cfg.server, action_steps=cfg.action_steps, sample_steps=cfg.sample_steps)
+        policy = RemotePolicy(cfg.server, action_steps=cfg.action_steps, sample_steps=cfg.sample_steps)
+        _check_weights(cfg, facts, policy.metadata.get("checkpoint"))
+        return policy
     if cfg.policy == "run":
         from pvi_pipeline.evaluation.runtime import RunPolicy
 
-        return RunPolicy.from_run(
-            cfg.run, action_steps=cfg.action_steps, sample_steps=cfg.sample_steps, device=cfg.device
+        step = (facts.get("checkpoint") or {}).get("step")  # pinned: the run may train on meanwhile
+        policy = RunPolicy.from_run(
+            cfg.run,
+            action_steps=cfg.action_steps,
+            sample_steps=cfg.sample_steps,
+            device=cfg.device,
+            step=step,
         )
+        _check_weights(cfg, facts, policy.checkpoint)
+        return policy
     return SANITY_POLICIES[cfg.policy]()
+
+
+def _check_weights(cfg: EvalConfig, facts: dict, loaded: dict | None) -> None:
+    """A worker must roll out the weights the eval recorded, not whatever is newest now."""
+    if facts.get("checkpoint") and loaded != facts["checkpoint"]:
+        raise UserError(
+            f"{cfg.out}: the eval records weights {facts['checkpoint']} of run {cfg.run}, but the policy "
+            f"loaded {loaded} (the checkpoint was rewritten, or the server restarted on other weights); "
+            "run the eval again"
+        )
 
 
 def execute_unit(cfg_json: str, facts_json: str, unit: RolloutUnit) -> rollouts_io.RolloutRecord:
@@ -162,10 +193,8 @@ def execute_unit(cfg_json: str, facts_json: str, unit: RolloutUnit) -> rollouts_
             / f"{facts['task_groups'][unit.task].replace('/', '-')}_{unit.task}"
             / f"eval_episode_{unit.episode_ix}.mp4"
         )
-        path = Path(cfg.out) / rel
-        tmp = path.with_name(f".{path.stem}.tmp.mp4")
-        write_video(tmp, mark_outcome(result.frames, result.success), fps=env.fps)
-        os.replace(tmp, path)
+        with replacing(Path(cfg.out) / rel, suffix=".tmp.mp4") as tmp:  # per-process temp name
+            write_video(tmp, mark_outcome(result.frames, result.success), fps=env.fps)
         video = str(rel)
     record = rollouts_io.RolloutRecord(
         task=unit.task,
@@ -194,15 +223,24 @@ def _init_worker() -> None:
 # --- the whole eval ----------------------------------------------------------------------------
 
 
-def run_eval(cfg: EvalConfig, on_record=None) -> EvalResult:
+def run_eval(cfg: EvalConfig, on_record=None, overwrite: bool = False) -> EvalResult:
     """Run every unfinished rollout of `cfg`, then write rollouts.parquet and eval_info.json.
 
     Idempotent: re-running the same config skips finished rollouts (a killed eval resumes).
-    on_record(record) is called in this process after each rollout finishes (tests, progress).
+    One eval writes a folder at a time (a second is refused, naming the holder); `overwrite`
+    deletes the folder's earlier rollouts first. on_record(record) is called in this process
+    after each rollout finishes (tests, progress).
     """
-    out = Path(cfg.out)
     if cfg.workers > 1 and cfg.scheduler:
         raise UserError("--workers and --scheduler are exclusive (Dask workers are set on the cluster)")
+    out = Path(cfg.out)
+    with OwnerLock(out, "eval"):
+        if overwrite and out.exists():
+            shutil.rmtree(out)
+        return _run_eval_owned(cfg, out, on_record)
+
+
+def _run_eval_owned(cfg: EvalConfig, out: Path, on_record) -> EvalResult:
     facts = resolve(cfg)
     save_or_check_config(cfg, facts)
     units = plan_units(cfg)

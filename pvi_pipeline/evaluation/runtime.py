@@ -164,6 +164,7 @@ class RunPolicy:
 
     needs_images = True
     env_state_dim = 0  # low-dim runs (set by from_run): also feed obs["environment_state"]
+    checkpoint: dict | None = None  # from_run: {"step", "weights_sha256"} of the weights loaded
 
     def __init__(
         self,
@@ -190,11 +191,20 @@ class RunPolicy:
         self.plan_s: list[float] = []  # wall time of each planning call (encoders + sampling)
 
     @classmethod
-    def from_run(cls, run_dir: str | Path, *, action_steps: int, sample_steps: int = 4, device: str = "cpu"):
+    def from_run(
+        cls,
+        run_dir: str | Path,
+        *,
+        action_steps: int,
+        sample_steps: int = 4,
+        device: str = "cpu",
+        step: int | None = None,
+    ):
+        """The run at its last checkpoint, or at `step` (eval pins the step it recorded)."""
         from pvi_pipeline.data.windows import WindowSpec
         from pvi_pipeline.training.run import CONFIG_FILE, load_run
 
-        run = load_run(run_dir, device=device)
+        run = load_run(run_dir, device=device, step=step)
         aux = list(run.config.get("aux") or run.encoders)
         recorded_in = f"run {run_dir} ({Path(run_dir) / CONFIG_FILE}, from training cache {run.fingerprint})"
         encoders = [_load_encoder_from_spec(run.encoders[name], device, recorded_in) for name in aux]
@@ -211,6 +221,7 @@ class RunPolicy:
             device=device,
         )
         policy.env_state_dim = int(run.config["head"].get("env_state_dim", 0))
+        policy.checkpoint = run.checkpoint.identity()  # {"step", "weights_sha256"}
         return policy
 
     def session(self, *, action_steps: int | None = None, sample_steps: int | None = None) -> RunPolicy:
@@ -229,6 +240,7 @@ class RunPolicy:
             device=str(self.device),
         )
         other.env_state_dim = self.env_state_dim
+        other.checkpoint = self.checkpoint
         return other
 
     def reset(self, env, task, seed: int) -> None:

@@ -66,6 +66,7 @@ def run_metadata(run_dir: str | Path, policy) -> dict:
         "protocol": PROTOCOL_VERSION,
         "run": policy.name,
         "run_dir": str(Path(run_dir).resolve()),
+        "checkpoint": policy.checkpoint,  # {"step", "weights_sha256"}: eval records it
         "method": info.method,
         "training_tasks": info.training_tasks,
         "demo_seeds": sorted(info.demo_seeds),

@@ -8,7 +8,9 @@
 
 Writes OUT/eval_config.json, OUT/rollouts.parquet (task, seed, success, steps, time_s, ... one row
 per rollout), OUT/eval_info.json (LeRobot's layout) and OUT/videos/<group>_<task>/eval_episode_<i>.mp4.
-Re-running the same command resumes: finished rollouts are skipped. With --server the rollouts run
+Re-running the same command resumes: finished rollouts are skipped, and only while the run's
+weights are the recorded ones (eval_config.json: checkpoint step + weights hash; --overwrite
+starts over). One eval writes a folder at a time. With --server the rollouts run
 here and the policy on the server (same actions as in-process; the run is the one it serves).
 """
 
@@ -63,6 +65,9 @@ def command(
     server: str = typer.Option(
         None, "--server", help="Policy server URL (ws://HOST:PORT of `pvi-pipeline serve`) instead of --run."
     ),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Delete --out's earlier rollouts and start over (e.g. after the run trained on)."
+    ),
 ) -> None:
     """Evaluate a run (or the expert / zero / random / jitter sanity policy) in closed loop."""
     from pydantic import ValidationError
@@ -94,7 +99,7 @@ def command(
         )
     except ValidationError as err:
         raise UserError(f"eval options: {'; '.join(e['msg'] for e in err.errors())}") from None
-    result = run_eval(cfg)
+    result = run_eval(cfg, overwrite=overwrite)
     for t in result.eval_info["per_task"]:
         m = t["metrics"]
         lo, hi = m["pc_success_ci95"]

@@ -55,6 +55,17 @@ class Checkpoint:
 
         return load_file(str(self.model_file), device=str(device))
 
+    def identity(self) -> dict:
+        """{"step", "weights_sha256"}: which weights these are (sha256 of the model file, 16 hex),
+        recorded by eval so that a resumed eval never mixes rollouts of different weights."""
+        import hashlib
+
+        h = hashlib.sha256()
+        with open(self.model_file, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        return {"step": self.step, "weights_sha256": h.hexdigest()[:16]}
+
     def load_training_state(self) -> dict:
         # Our own file (optimizer state, RNG states, loader position): not an untrusted download.
         return torch.load(self.state_file, map_location="cpu", weights_only=False)

@@ -64,6 +64,7 @@ class LoadedRun:
     encoders:    encoder spec dicts for the aux features the policy consumes, by name
     vlm:         VLM spec dict
     step:        checkpoint step loaded
+    checkpoint:  the checkpoint loaded (`.identity()`: step + weights hash)
     """
 
     policy: torch.nn.Module
@@ -75,6 +76,7 @@ class LoadedRun:
     vlm: dict
     step: int
     run_dir: Path
+    checkpoint: Checkpoint
 
 
 def base_head(record: RunRecord, device: torch.device | str = "cpu") -> tuple[torch.nn.Module, str]:
@@ -177,4 +179,5 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu", step: int 
         vlm=record.vlm,
         step=ckpt.step,
         run_dir=run_dir,
+        checkpoint=ckpt,
     )
