@@ -412,3 +412,78 @@ def test_an_unknown_codebase_version_is_refused(tmp_path):
     ):
         run(_job([ds], tmp_path / "c.zarr"), progress=False)
     assert not (tmp_path / "c.zarr").exists()
+
+
+# ---- worker processes: one dying fails only its unit, all die with their parent ---------------
+
+_WORKERS_SCRIPT = """
+import sys, torch
+torch.set_num_threads(1)
+from pvi_pipeline.cache.extraction import ExtractJob
+from pvi_pipeline.stages.extract import run
+text, failed = run(ExtractJob.model_validate_json(sys.argv[1]), workers=2, progress=False)
+print(text)
+sys.exit(1 if failed else 0)
+"""
+
+
+def _pool_workers(parent: int) -> list[int]:
+    """Pids of the spawned pool workers of `parent` (not its resource tracker)."""
+    pids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            cmdline = (stat.parent / "cmdline").read_bytes().replace(b"\0", b" ")
+        except OSError:
+            continue
+        if int(fields[1]) == parent and b"spawn_main" in cmdline and b"resource_tracker" not in cmdline:
+            pids.append(int(stat.parent.name))
+    return pids
+
+
+def _start_two_workers(tmp_path, episodes: int = 6):
+    ds = make_dataset(tmp_path / "ds", episodes=episodes, length=24)
+    out = tmp_path / "w.zarr"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _WORKERS_SCRIPT, _job([ds], out).model_dump_json()],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    deadline = time.time() + 180
+    while time.time() < deadline and proc.poll() is None:
+        if len(_pool_workers(proc.pid)) == 2 and any((out / "_ledger" / "leases").glob("*/g*.json")):
+            return proc, out
+        time.sleep(0.02)
+    raise AssertionError(f"the workers never started: {proc.communicate()}")
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds worker pids in /proc")
+def test_a_killed_worker_fails_nothing_but_its_attempt(tmp_path):
+    """SIGKILL of one pool worker used to end the whole run (BrokenProcessPool); now the pool is
+    rebuilt, the interrupted unit is extracted again, and the run completes."""
+    proc, out = _start_two_workers(tmp_path)
+    os.kill(_pool_workers(proc.pid)[0], signal.SIGKILL)
+    stdout, stderr = proc.communicate(timeout=300)
+    assert proc.returncode == 0, stdout + stderr[-2000:]
+    store = CacheStore.open(out)
+    assert all(store.is_committed(u.id) for u in store.units()) and store.ledger.failed() == {}
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds worker pids in /proc")
+def test_workers_die_with_their_parent(tmp_path):
+    proc, out = _start_two_workers(tmp_path)
+    workers = _pool_workers(proc.pid)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=30)
+    deadline = time.time() + 15
+    while time.time() < deadline and any(Path(f"/proc/{p}").exists() for p in workers):
+        time.sleep(0.1)
+    alive = []
+    for p in workers:  # a zombie (state Z) has exited: only its parent could reap it
+        try:
+            if (Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()[0]) != "Z":
+                alive.append(p)
+        except OSError:
+            pass
+    assert alive == [], f"workers {alive} outlived the killed extract"
+    text, failed = run(_job([tmp_path / "ds"], out), progress=False)  # and the store resumes
+    assert failed == 0

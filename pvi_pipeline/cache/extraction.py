@@ -17,6 +17,8 @@ failed with the reason and leaves everything committed untouched.
 from __future__ import annotations
 
 import hashlib
+import os
+import threading
 import time
 import traceback
 from collections import deque
@@ -640,7 +642,21 @@ def _worker_state(job: ExtractJob) -> tuple[CacheStore, Extractor]:
 
 
 def _init_process(job_json: str) -> None:
+    _exit_with_parent()
     _worker_state(ExtractJob.model_validate_json(job_json))  # threads set, models loaded once
+
+
+def _exit_with_parent(every_s: float = 1.0) -> None:
+    """A pool worker whose parent died (SIGKILL of `extract`) exits instead of running on: a
+    daemon thread checks the parent pid. Its held lease is then taken over at once (dead pid)."""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(every_s)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def unit_task(job_json: str, unit_json: str) -> dict[str, Any]:
@@ -664,22 +680,56 @@ def _collect(results_iter, total: int, progress: bool) -> list[UnitResult]:
     return out
 
 
-def run_workers(job: ExtractJob, store: CacheStore, workers: int, progress: bool = True) -> list[UnitResult]:
-    """`--workers N`: N local processes (spawned), each loading the models once."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
+# A unit whose worker process died (SIGKILL, out of memory) this many times is marked failed.
+WORKER_DEATHS_PER_UNIT = 2
 
-    todo = pending_units(store)
+
+def run_workers(job: ExtractJob, store: CacheStore, workers: int, progress: bool = True) -> list[UnitResult]:
+    """`--workers N`: N local processes (spawned), each loading the models once.
+
+    A worker that dies takes only its own unit down: the pool is rebuilt for the units left, and
+    a unit that was being extracted in WORKER_DEATHS_PER_UNIT deaths is marked failed.
+    """
+    results: list[UnitResult] = []
+    deaths: dict[str, int] = {}
+    while todo := [u for u in pending_units(store) if u.id not in {r.unit for r in results}]:
+        broken: list[str] = []
+        results += _collect(_pool_results(job, todo, workers, broken), len(todo), progress)
+        if not broken:
+            break
+        held_by_dead = {u.id for u in todo if (info := store.ledger.lease_info(u.id)) and info["stale"]}
+        for unit in held_by_dead:
+            deaths[unit] = deaths.get(unit, 0) + 1
+            if deaths[unit] >= WORKER_DEATHS_PER_UNIT:
+                reason = (f"unit {unit}: its worker process died {deaths[unit]} times while extracting it "
+                          f"(killed, or out of memory?): {broken[0]}")  # fmt: skip
+                store.ledger.mark_failed(unit, reason)
+                results.append(UnitResult(unit, "failed", reason=reason))
+        if not held_by_dead:  # died between units: nothing to blame, but never loop for ever
+            deaths["(pool)"] = deaths.get("(pool)", 0) + 1
+            if deaths["(pool)"] >= WORKER_DEATHS_PER_UNIT:
+                raise UserError(f"extract: worker processes keep dying ({broken[0]}); see the system log")
+    return _finish_busy(job, store, results, progress)
+
+
+def _pool_results(job: ExtractJob, todo: list[UnitSpec], workers: int, broken: list):
+    """Yield each unit's result dict from a fresh pool; stop, noting why in `broken`, if a worker
+    process dies (the pool is unusable then)."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
     job_json = job.model_dump_json()
     with ProcessPoolExecutor(
         workers, mp_context=mp.get_context("spawn"), initializer=_init_process, initargs=(job_json,)
     ) as pool:
-        results = _collect(
-            pool.map(unit_task, [job_json] * len(todo), [u.model_dump_json() for u in todo]),
-            len(todo),
-            progress,
-        )
-    return _finish_busy(job, store, results, progress)
+        futures = [pool.submit(unit_task, job_json, u.model_dump_json()) for u in todo]
+        for future in as_completed(futures):
+            try:
+                yield future.result()
+            except BrokenProcessPool as err:
+                broken.append(str(err) or "a worker process died")
+                return
 
 
 def run_dask(job: ExtractJob, store: CacheStore, scheduler: Any, progress: bool = True) -> list[UnitResult]:
