@@ -377,7 +377,7 @@ BAD_EPISODES = {
 
 
 @pytest.mark.parametrize("case", list(BAD_EPISODES))
-def test_one_bad_episode_fails_alone(tmp_path, case):
+def test_one_bad_episode_fails_alone(tmp_path, case, capsys):
     """Each defect that used to crash the statistics (or pass unnoticed) now fails only its own
     unit, naming file, episode and field; the other episodes are committed and the statistics
     come from them alone."""
@@ -399,6 +399,13 @@ def test_one_bad_episode_fails_alone(tmp_path, case):
     assert sorted(u.id for u in store.units() if store.is_committed(u.id)) == ["00_000000", "00_000002"]
     good = np.concatenate([load_episode(ds, e).state for e in (0, 2)])
     assert np.allclose(store.stats["state"]["mean"], compute_stats(good)["mean"])
+    if case == "empty episode":  # train opens the incomplete cache, and says what is missing
+        from pvi_pipeline.schemas.run import TrainConfig
+        from pvi_pipeline.training.session import _open_caches
+
+        _open_caches(TrainConfig(caches=[str(out)], method="base", out=str(tmp_path / "run")))
+        warning = capsys.readouterr().err
+        assert "1 of 3 episodes are not in the cache (1 failed extraction" in warning and why in warning
 
 
 def test_an_unknown_codebase_version_is_refused(tmp_path):

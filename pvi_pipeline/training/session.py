@@ -82,7 +82,26 @@ def _open_caches(cfg: TrainConfig):
                 f"{s.path}: the cache has no committed samples (empty manifest.parquet); "
                 f"finish `pvi-pipeline extract` first (see `pvi-pipeline status {s.path}`)"
             )
+        _warn_incomplete(s)
     return stores
+
+
+def _warn_incomplete(store) -> None:
+    """Training on a cache that misses episodes is allowed, but never silent."""
+    import sys
+
+    units = store.units()
+    missing = [u.id for u in units if not store.is_committed(u.id)]
+    if not missing:
+        return
+    failed = store.ledger.failed()
+    first = f"; first failure: {failed[missing[0]]['reason']}" if missing[0] in failed else ""
+    print(
+        f"warning: {store.path}: {len(missing)} of {len(units)} episodes are not in the cache "
+        f"({sum(m in failed for m in missing)} failed extraction, the rest not extracted yet){first}; "
+        f"training on the other {len(units) - len(missing)} (`pvi-pipeline status {store.path}` lists them)",
+        file=sys.stderr,
+    )
 
 
 def _resolve_aux(cfg: TrainConfig, stores) -> list[str]:
