@@ -38,6 +38,10 @@ def replacing(path: str | os.PathLike, suffix: str = ".tmp", fsync: bool = False
             with open(tmp, "rb+") as f:
                 os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as err:
+        if err.filename:  # open() names its file; a full disk on write() or flush() does not
+            raise
+        raise OSError(err.errno, f"{err.strerror} (writing {path})", str(path)) from err
     finally:
         tmp.unlink(missing_ok=True)
 

@@ -229,6 +229,30 @@ def test_two_thread_runs_are_identical(demo_cache, tmp_path, tmp_path_factory, m
     ]
 
 
+def test_disk_full_at_a_checkpoint_names_it_and_keeps_the_last_one(demo_cache, tmp_path, monkeypatch):
+    """ENOSPC while saving step 4 (injected: no small disk to fill here): the error names the
+    checkpoint and the intact previous one, no temp folder is left, and --resume continues."""
+    import errno
+
+    import pvi_pipeline.training.checkpoint as checkpoint
+
+    out = tmp_path / "full"
+    real_save, calls = torch.save, []
+
+    def save_until_full(obj, path, *a, **kw):
+        calls.append(path)
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_save(obj, path, *a, **kw)
+
+    monkeypatch.setattr(checkpoint.torch, "save", save_until_full)
+    with pytest.raises(UserError, match=r"000004: cannot write the checkpoint of step 4 .*000002 is intact"):
+        train(_cfg(demo_cache, out, steps=6, checkpoint_every=2), progress=False)
+    assert not list((out / "checkpoints").glob(".tmp-*"))
+    monkeypatch.setattr(checkpoint.torch, "save", real_save)
+    assert train(_cfg(demo_cache, out, steps=6, checkpoint_every=2), resume=True, progress=False).step == 6
+
+
 def test_resume_skips_a_truncated_checkpoint(demo_cache, tmp_path, capsys):
     """A torn training_state.pt in the newest checkpoint: --resume says so and continues from the
     previous intact one, ending where an uninterrupted run ends."""

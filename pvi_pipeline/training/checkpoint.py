@@ -98,11 +98,20 @@ def save_checkpoint(
     tmp = ckpt_root / f"{TMP_PREFIX}{step_dirname(step)}-{os.getpid()}"
     tmp.mkdir()
     tensors = {k: v.detach().to("cpu").contiguous() for k, v in weights.items()}
-    save_file(tensors, str(tmp / MODEL_FILE), metadata={k: str(v) for k, v in metadata.items()})
-    torch.save(training_state, tmp / STATE_FILE)
-    for f in (MODEL_FILE, STATE_FILE):
-        _fsync_file(tmp / f)
-    _fsync_dir(tmp)
+    try:
+        save_file(tensors, str(tmp / MODEL_FILE), metadata={k: str(v) for k, v in metadata.items()})
+        torch.save(training_state, tmp / STATE_FILE)
+        for f in (MODEL_FILE, STATE_FILE):
+            _fsync_file(tmp / f)
+        _fsync_dir(tmp)
+    except (OSError, RuntimeError) as err:  # torch.save reports a full disk as a RuntimeError
+        shutil.rmtree(tmp, ignore_errors=True)
+        previous = last_checkpoint(ckpt_root)
+        kept = f"checkpoint {previous.path.name} is intact; " if previous else ""
+        raise UserError(
+            f"{ckpt_root / step_dirname(step)}: cannot write the checkpoint of step {step} ({err}); "
+            f"{kept}free space and run again with --resume"
+        ) from err
     final = ckpt_root / step_dirname(step)
     if final.exists():  # the same step saved again (e.g. pre-empted right at a checkpoint step)
         old = ckpt_root / f"{TMP_PREFIX}old-{step_dirname(step)}-{os.getpid()}"
