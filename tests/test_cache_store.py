@@ -235,3 +235,32 @@ def test_chunk_files_are_the_bytes_zarr_writes(tmp_path, streamed):
     for name in names:
         assert (ours / name).read_bytes() == (tmp_path / "by_zarr" / name).read_bytes(), name
     assert np.array_equal(zarr.open_array(str(ours), mode="r")[...], arrays["vjepa2"])
+
+
+def test_sweep_removes_what_killed_writers_left(tmp_path):
+    """A lease left on a committed unit by a holder that died, and an old marker temp file, are
+    swept; a live holder's lease on a pending unit is not."""
+    import json
+    import socket
+    import subprocess
+    import sys
+
+    store, layout = _empty(tmp_path)
+    u0 = store.units()[0]
+    store.write_unit(u0, synthetic_arrays(layout, u0))
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    )
+    leftover = store.ledger.root / "leases" / u0.id / "g000000.json"
+    leftover.parent.mkdir(parents=True)
+    leftover.write_text(
+        json.dumps({"host": socket.gethostname(), "pid": int(dead.stdout), "time": 0, "generation": 0})
+    )
+    marker_tmp = store.ledger.root / "done" / ".00_000001.json.1234-abcd.tmp"
+    marker_tmp.write_text("{")
+    os.utime(marker_tmp, (time.time() - 3600,) * 2)
+    live = store.ledger.claim("00_000002")
+
+    assert store.sweep_litter() == 2
+    assert not leftover.parent.exists() and not marker_tmp.exists()
+    assert live.is_current() and live.path.exists()

@@ -268,6 +268,12 @@ class CacheStore:
                 if f.endswith(".tmp") and now - p.stat().st_mtime > min_age_s:
                     p.unlink(missing_ok=True)
                     removed += 1
+        # Leases a killed holder left on a unit that is committed since: nobody will claim it
+        # again, so nobody else would ever remove them.
+        for unit, info in self.ledger.claimed().items():
+            if info["stale"] and self.ledger.is_done(unit):
+                shutil.rmtree(self.ledger.leases.folder / unit, ignore_errors=True)
+                removed += 1
         return removed
 
 
