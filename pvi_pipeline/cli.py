@@ -36,6 +36,7 @@ COMMANDS: list[tuple[str, str]] = [
     ("report", "report"),
     ("params", "params"),
     ("status", "status"),
+    ("probe", "probe"),
     ("experiment", "experiment"),
     ("quickstart", "quickstart"),
 ]
