@@ -18,6 +18,7 @@ _REGISTRY: tuple[str, ...] = (
     "press_then_pick",
     "stack_cubes",
     "lift_bar",
+    "cued_pick",
 )
 
 
