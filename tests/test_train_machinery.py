@@ -16,7 +16,7 @@ from pvi_pipeline.schemas.run import TrainConfig
 from pvi_pipeline.training.checkpoint import last_checkpoint, list_checkpoints, save_checkpoint
 from pvi_pipeline.training.loop import train_loop
 from pvi_pipeline.training.metrics import read_metrics
-from pvi_pipeline.training.optim import lr_factor, warmup_steps
+from pvi_pipeline.training.optim import make_scheduler, warmup_steps
 
 
 class SmallPolicy(torch.nn.Module):
@@ -109,14 +109,18 @@ def _train(run_dir, stop_after=None, resume=False, signal_at=None):
 
 
 def test_lr_schedule_is_hf_warmup_cosine():
-    cfg = TrainConfig(caches=["x"], method="base", out="x", steps=100, warmup_ratio=0.05)
-    w = warmup_steps(cfg)
-    assert w == 5
-    assert lr_factor(0, 100, w) == 0.0
-    assert lr_factor(5, 100, w) == pytest.approx(1.0)
-    assert lr_factor(2, 100, w) == pytest.approx(0.4)
-    assert lr_factor(52, 100, w) == pytest.approx(0.5 * (1 + math.cos(math.pi * 47 / 95)))
-    assert lr_factor(100, 100, w) == pytest.approx(0.0, abs=1e-12)
+    cfg = TrainConfig(caches=["x"], method="base", out="x", steps=100, warmup_ratio=0.05, lr=2.0)
+    assert warmup_steps(cfg) == 5  # HF: ceil(max_steps * warmup_ratio)
+    optimizer = torch.optim.SGD([torch.nn.Parameter(torch.zeros(1))], lr=cfg.lr)
+    scheduler = make_scheduler(optimizer, cfg)
+    lrs = []
+    for _ in range(101):
+        lrs.append(optimizer.param_groups[0]["lr"])
+        optimizer.step()
+        scheduler.step()
+    assert lrs[0] == 0.0 and lrs[2] == pytest.approx(0.8) and lrs[5] == pytest.approx(2.0)
+    assert lrs[52] == pytest.approx(2.0 * 0.5 * (1 + math.cos(math.pi * 47 / 95)))
+    assert lrs[100] == pytest.approx(0.0, abs=1e-12)
 
 
 def test_resume_reproduces_uninterrupted_run_bit_for_bit(tmp_path):

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import math
-
-from scipy.stats import norm
+from scipy.stats import binomtest
 
 
 def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
@@ -18,11 +16,7 @@ def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[f
         raise ValueError(f"wilson_interval: confidence must be in (0, 1), got {confidence}")
     if n == 0:
         return 0.0, 1.0
-    z = float(norm.ppf(0.5 + confidence / 2.0))
-    p = successes / n
-    denom = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1.0 - p) / n + z * z / (4 * n * n)) / denom
-    lo, hi = max(0.0, centre - half), min(1.0, centre + half)
+    ci = binomtest(successes, n).proportion_ci(confidence_level=confidence, method="wilson")
+    lo, hi = max(0.0, float(ci.low)), min(1.0, float(ci.high))
     # p = 0 or 1 give a bound of exactly 0 or 1 in theory; float rounding misses it by 1 ulp.
     return (0.0 if successes == 0 else lo), (1.0 if successes == n else hi)

@@ -31,17 +31,8 @@ def warmup_steps(cfg: TrainConfig) -> int:
     return math.ceil(cfg.steps * cfg.warmup_ratio)
 
 
-def lr_factor(step: int, total: int, warmup: int) -> float:
-    """Multiplier of the peak LR at optimizer step `step` (0-based): HF `get_cosine_schedule_with_warmup`.
-
-    Linear from 0 over `warmup` steps, then half a cosine down to 0 at `total`.
-    """
-    if step < warmup:
-        return step / max(1, warmup)
-    progress = (step - warmup) / max(1, total - warmup)
-    return max(0.0, 0.5 * (1.0 + math.cos(math.pi * progress)))
-
-
 def make_scheduler(optimizer: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
-    total, warmup = cfg.steps, warmup_steps(cfg)
-    return torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, total, warmup))
+    """HF's own warmup + cosine schedule (linear from 0 over the warmup, half a cosine to 0)."""
+    from transformers import get_cosine_schedule_with_warmup
+
+    return get_cosine_schedule_with_warmup(optimizer, warmup_steps(cfg), cfg.steps)
