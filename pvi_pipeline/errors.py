@@ -21,3 +21,14 @@ class Preempted(Exception):
     It is not a success: `train && eval` and the experiment orchestrator must not go on with a
     partial model. Re-running the same command continues from the checkpoint.
     """
+
+
+def options_error(stage: str, err) -> UserError:
+    """A pydantic ValidationError of a stage's options as a UserError: each bad field with its
+    message, without pydantic's "Value error, " prefix."""
+    parts = []
+    for e in err.errors():
+        field = ".".join(str(x) for x in e["loc"])
+        msg = e["msg"].removeprefix("Value error, ")
+        parts.append(f"{field}: {msg}" if field else msg)
+    return UserError(f"{stage}: {'; '.join(parts)}")

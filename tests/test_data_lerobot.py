@@ -466,3 +466,18 @@ def test_read_v30_with_episodes_concatenated_in_one_file(tmp_path):
         assert len(ep.frames["cam_high"]) == len(state)
         assert np.abs(ep.frames["cam_high"].astype(int) - frames["cam_high"]).mean() < MEAN_ABS_TOL
         assert ep.task == "stack"
+
+
+def test_one_writer_per_dataset_and_no_lock_left_behind(tmp_path):
+    from pvi_pipeline.data.lerobot import DatasetSchema, LeRobotWriter
+    from pvi_pipeline.errors import UserError
+    from pvi_pipeline.schemas.keys import VIEWS
+
+    schema = DatasetSchema(fps=50, views=list(VIEWS), image_size=(32, 48))
+    with LeRobotWriter(tmp_path / "ds", schema):
+        assert (tmp_path / "ds" / "meta" / "pvi_writer.lock").exists()
+        with pytest.raises(UserError, match="another LeRobotWriter"):
+            LeRobotWriter(tmp_path / "ds", schema)
+    assert not (tmp_path / "ds" / "meta" / "pvi_writer.lock").exists()
+    with LeRobotWriter(tmp_path / "ds", schema):  # the folder can be written again
+        pass

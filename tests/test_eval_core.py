@@ -124,3 +124,29 @@ def test_config_validation_and_resume_guard(tmp_path):
     # ... settings that change results may not.
     with pytest.raises(UserError, match="seed"):
         save_or_check_config(cfg.model_copy(update={"seed": 1}), {"label": "zero"})
+
+
+def test_cli_task_forms_and_option_errors(tmp_path):
+    """`--task` repeats and comma-separates (as in demos); option errors name the problem without
+    pydantic's "Value error," prefix."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from pvi_pipeline.cli import app
+
+    out = tmp_path / "ev"
+    args = ["eval", "--policy", "zero", "--task", "press_button", "--task", "transfer_cube,press_button",
+            "--episodes", "1", "--max-steps", "2", "--videos", "0", "--out", str(out)]  # fmt: skip
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert json.loads((out / "eval_config.json").read_text())["config"]["tasks"] == [
+        "press_button",
+        "transfer_cube",
+    ]
+
+    res = CliRunner().invoke(
+        app, ["eval", "--policy", "zero", "--run", "r", "--task", "press_button", "--out", "x"]
+    )
+    assert isinstance(res.exception, UserError)
+    assert str(res.exception) == "eval: --run and --policy zero are exclusive"

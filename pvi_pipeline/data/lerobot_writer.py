@@ -24,6 +24,7 @@ The real lerobot 0.4.4 `LeRobotDataset(repo_id, root=...)` loads this layout
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -147,15 +148,25 @@ class LeRobotWriter:
         """One writer per dataset folder: a second process would race for the same episode index."""
         import fcntl
 
-        path = self.root / fmt.WRITER_FILE.replace(".json", ".lock")
+        path = self._lock_path
         path.parent.mkdir(parents=True, exist_ok=True)
-        handle = open(path, "w")  # held open for the writer's lifetime
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError as err:
+        while True:
+            handle = open(path, "w")  # held open for the writer's lifetime
+            try:
+                fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError as err:
+                handle.close()
+                raise UserError(f"{self.root}: another LeRobotWriter (process) is writing this dataset") from err
+            try:  # the holder before us removes the file on close: make sure ours is the live one
+                if os.stat(path).st_ino == os.fstat(handle.fileno()).st_ino:
+                    return handle
+            except FileNotFoundError:
+                pass
             handle.close()
-            raise UserError(f"{self.root}: another LeRobotWriter (process) is writing this dataset") from err
-        return handle
+
+    @property
+    def _lock_path(self) -> Path:
+        return self.root / fmt.WRITER_FILE.replace(".json", ".lock")
 
     def _remove_uncommitted(self) -> None:
         """Delete files of episodes without a commit record (left by a killed run) and temp files,
@@ -460,7 +471,8 @@ class LeRobotWriter:
         """Finalize and release the folder lock."""
         try:
             self.finalize()
-        finally:
+        finally:  # removed while still held, so no later writer can lock a file that is gone
+            self._lock_path.unlink(missing_ok=True)
             self._lock.close()
 
     def __exit__(self, *exc) -> None:

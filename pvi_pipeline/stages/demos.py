@@ -64,10 +64,12 @@ def parse_image_size(text: str) -> tuple[int, int]:
     return h, w
 
 
-def resolve_tasks(names: list[str]) -> list[str]:
+def resolve_tasks(values: list[str]) -> list[str]:
+    """`--task` values as every stage reads them: repeated and/or comma separated, or 'all'."""
     from pvi_pipeline.sim import list_tasks
 
     known = list_tasks()
+    names = [t.strip() for v in values for t in v.split(",") if t.strip()]
     tasks = known if "all" in names else list(dict.fromkeys(names))
     unknown = [t for t in tasks if t not in known]
     if unknown:
@@ -251,7 +253,9 @@ def write_preview(root: Path) -> Path:
 
 
 def command(
-    task: list[str] = typer.Option(..., "--task", help="Sim task name; repeat for several, or 'all'."),
+    task: list[str] = typer.Option(
+        ..., "--task", help="Sim task name; repeat or comma-separate for several, or 'all'."
+    ),
     episodes: int = typer.Option(50, "--episodes", min=1, help="Successful episodes to record per task."),
     out: Path = typer.Option(..., "--out", help="Output LeRobot v3.0 dataset folder (re-run to continue)."),
     seed: int = typer.Option(0, "--seed", min=0, help="Base seed; episode seeds are seed*100000 + k."),

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import typer
 
-from pvi_pipeline.errors import UserError
+from pvi_pipeline.errors import UserError, options_error
 
 
 def _image_size(text: str | None) -> tuple[int, int] | None:
@@ -37,8 +37,10 @@ def command(
     out: Path = typer.Option(
         ..., "--out", help="Output folder (created; re-run the same command to resume)."
     ),
-    task: str = typer.Option(
-        ..., "--task", help="Sim task name(s), comma separated (see pvi_pipeline.sim.list_tasks)."
+    task: list[str] = typer.Option(
+        ...,
+        "--task",
+        help="Sim task name; repeat or comma-separate for several, or 'all' (`pvi-pipeline tasks`).",
     ),
     run: Path = typer.Option(None, "--run", help="Trained run directory (`pvi-pipeline train --out`)."),
     policy: str = typer.Option(
@@ -66,7 +68,9 @@ def command(
         None, "--server", help="Policy server URL (ws://HOST:PORT of `pvi-pipeline serve`) instead of --run."
     ),
     overwrite: bool = typer.Option(
-        False, "--overwrite", help="Delete --out's earlier rollouts and start over (e.g. after the run trained on)."
+        False,
+        "--overwrite",
+        help="Delete --out's earlier rollouts and start over (e.g. after the run trained on).",
     ),
 ) -> None:
     """Evaluate a run (or the expert / zero / random / jitter sanity policy) in closed loop."""
@@ -74,6 +78,7 @@ def command(
 
     from pvi_pipeline.evaluation.config import DEFAULT_ACTION_STEPS, EvalConfig
     from pvi_pipeline.evaluation.runner import run_eval
+    from pvi_pipeline.stages.demos import resolve_tasks
 
     if server and not policy and not run:  # the run the server serves (its folder as the server sees it)
         from pvi_pipeline.serve.client import fetch_metadata
@@ -82,7 +87,7 @@ def command(
     try:
         cfg = EvalConfig(
             out=str(out),
-            tasks=[t.strip() for t in task.split(",") if t.strip()],
+            tasks=resolve_tasks(task),
             run=str(run) if run else None,
             policy=policy or "run",
             episodes=episodes,
@@ -98,7 +103,7 @@ def command(
             server=server,
         )
     except ValidationError as err:
-        raise UserError(f"eval options: {'; '.join(e['msg'] for e in err.errors())}") from None
+        raise options_error("eval", err) from None
     result = run_eval(cfg, overwrite=overwrite)
     for t in result.eval_info["per_task"]:
         m = t["metrics"]

@@ -79,7 +79,7 @@ def command(
     """Train from the feature cache; checkpoints are atomic and --resume is exact."""
     from pydantic import ValidationError
 
-    from pvi_pipeline.errors import Preempted, UserError
+    from pvi_pipeline.errors import Preempted, options_error
     from pvi_pipeline.schemas.run import TrainConfig
     from pvi_pipeline.training.session import train
 
@@ -105,9 +105,7 @@ def command(
             torch_threads=threads,
         )
     except ValidationError as err:
-        first = err.errors()[0]
-        field = ".".join(str(x) for x in first["loc"]) or "options"
-        raise UserError(f"train: {field}: {first['msg']}") from None
+        raise options_error("train", err) from None
     result = train(cfg, resume=resume, overwrite=overwrite, device=device)
     import os
 
