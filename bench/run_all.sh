@@ -25,5 +25,7 @@ run python bench/bench_loader.py
 run python bench/bench_models.py
 run python bench/bench_train.py
 run python bench/bench_eval.py
+run python bench/bench_serve.py
+run python bench/bench_faults.py --kills 3
 [ -n "${DEMOS:-}" ] && [ -n "${LEROBOT_PYTHON:-}" ] && run "$LEROBOT_PYTHON" bench/bench_lerobot_compat.py "$DEMOS"
 echo "log: $log"
