@@ -56,7 +56,7 @@ def test_report_from_two_eval_dirs(two_evals, tmp_path):
     zero, expert = two_evals
     report = build_report([zero, expert], tmp_path / "report", baseline="zero")
     text = report.read_text()
-    assert "| Task | zero (zero) | expert (expert) |" in text
+    assert "| Task | zero | expert |" in text
     rows = {line.split("|")[1].strip(): line for line in text.splitlines() if line.startswith("|")}
     expert_rate = json.loads((expert / "eval_info.json").read_text())["overall"]["pc_success"]
     assert "`transfer_cube`" in rows
@@ -75,7 +75,7 @@ def test_report_from_two_eval_dirs(two_evals, tmp_path):
 
 def test_report_shows_the_chance_floor_beside_every_task(two_evals, tmp_path):
     text = build_report(list(two_evals), tmp_path / "report").read_text()
-    assert "| Task | zero (zero) | expert (expert) | chance floor |" in text
+    assert "| Task | zero | expert | chance floor |" in text
     row = next(line for line in text.splitlines() if line.startswith("| `transfer_cube`"))
     floor = chance_floor("transfer_cube")
     lo, hi = wilson_interval(floor["successes"], floor["rollouts"])
@@ -108,7 +108,7 @@ def test_eval_cli_rejects_bad_options(tmp_path):
     res = CliRunner().invoke(
         app, ["--policy", "zero", "--task", "no_such_task", "--out", str(tmp_path / "y")]
     )
-    assert isinstance(res.exception, UserError) and "known tasks" in str(res.exception)
+    assert isinstance(res.exception, UserError) and "unknown task(s) ['no_such_task']" in str(res.exception)
     with pytest.raises(UserError, match="exclusive"):
         run_eval(
             EvalConfig(
@@ -119,3 +119,40 @@ def test_eval_cli_rejects_bad_options(tmp_path):
                 scheduler="tcp://127.0.0.1:1",
             )
         )
+
+
+def test_bold_only_where_the_intervals_separate():
+    from pvi_pipeline.evaluation.report import EvalSummary, TaskResult, success_table
+
+    def summary(label, k, n):
+        return EvalSummary(label, None, "pvi", None, {"press_button": TaskResult(k, n, True)})
+
+    close = success_table([summary("a", 2, 4), summary("b", 3, 4)], "a")  # 75 vs 50 at n = 4
+    assert "**" not in close.splitlines()[2]
+    clear = success_table([summary("a", 2, 50), summary("b", 45, 50)], "a")
+    assert "**90.0**" in clear.splitlines()[2] and "**4.0**" not in clear
+
+
+def test_loss_chart_continues_fine_tunes_after_their_base_and_labels_its_log_axis(tmp_path):
+    from pvi_pipeline.evaluation.report import EvalSummary, loss_curves, loss_figure
+
+    def run(name, steps, base=None):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps({"base": base or {"kind": "scratch"}}))
+        rows = [{"step": s, "loss": 1.0 / s} for s in range(1, steps + 1)]
+        (d / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+        return d
+
+    base = run("base", 300)
+    tune = run("tune", 50, {"kind": "run", "path": str(base), "checkpoint_step": 300})
+    evals = [EvalSummary("base", None, "base", base), EvalSummary("tune", None, "pvi", tune)]
+    curves = loss_curves(evals)
+    assert curves["base"][0][0] == 1 and curves["tune"][0][0] == 301 and curves["tune"][0][-1] == 350
+    fig = loss_figure(curves)
+    ax = fig.axes[0]
+    lo, hi = ax.get_ylim()
+    visible = [t for t in ax.get_yticks() if lo <= t <= hi]
+    assert len(visible) >= 4  # 1-2-5 ticks over 1/350 .. 1, not only the decades
+    labels = [t.get_text() for t in ax.get_yticklabels() if t.get_text()]
+    assert "0.01" in labels and "0.1" in labels

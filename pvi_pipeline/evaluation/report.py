@@ -93,7 +93,7 @@ def success_table(evals: list[EvalSummary], baseline: str) -> str:
     baseline rows (pp)."""
     base = next(e for e in evals if e.label == baseline)
     tasks = list(dict.fromkeys(t for e in evals for t in e.tasks))
-    header = "| Task | " + " | ".join(f"{e.label} ({e.method})" for e in evals) + f" | {FLOOR_COLUMN} |"
+    header = "| Task | " + " | ".join(column_title(e) for e in evals) + f" | {FLOOR_COLUMN} |"
     lines = [header, "|" + "---|" * (len(evals) + 2)]
     for task in tasks:
         cells = []
@@ -104,15 +104,25 @@ def success_table(evals: list[EvalSummary], baseline: str) -> str:
                 continue
             lo, hi = r.ci95
             mark = f" {UNSEEN_MARK}" if not r.in_training_tasks else ""
-            rates = [x.tasks[task].pc for x in evals if task in x.tasks]
-            # Bold the best (ties included, as the paper does) unless every method ties.
-            value = f"**{r.pc:.1f}**" if r.pc == max(rates) and min(rates) < max(rates) else f"{r.pc:.1f}"
+            others = [x.tasks[task] for x in evals if task in x.tasks and x is not e]
+            value = f"**{r.pc:.1f}**" if _clearly_best(r, others) else f"{r.pc:.1f}"
             cells.append(f"{value} [{lo:.0f}–{hi:.0f}] ({r.successes}/{r.n}){mark}")
         lines.append(f"| `{task}` | " + " | ".join([*cells, floor_cell(task)]) + " |")
     lines.append("| **Average success** | " + " | ".join([*(_fmt_pc(e.average) for e in evals), "–"]) + " |")
     deltas = ["–" if e is base else _fmt_delta(e.average - base.average) for e in evals]
     lines.append(f"| Δ vs. {base.label} (pp) | " + " | ".join([*deltas, "–"]) + " |")
     return "\n".join(lines)
+
+
+def column_title(e: EvalSummary) -> str:
+    """`label (method)`, or the label alone when it already is the method's name."""
+    return e.label if e.label == e.method else f"{e.label} ({e.method})"
+
+
+def _clearly_best(r: TaskResult, others: list[TaskResult]) -> bool:
+    """Bold only a result whose Wilson interval lies above every other column's: a higher rate
+    with overlapping intervals is within noise (e.g. 3/4 vs 2/4)."""
+    return bool(others) and all(r.ci95[0] > o.ci95[1] for o in others)
 
 
 def task_floor(task: str) -> dict | None:
@@ -249,31 +259,60 @@ def plot_success(evals: list[EvalSummary], path: Path) -> Path:
     return path
 
 
-def plot_losses(evals: list[EvalSummary], path: Path) -> Path | None:
-    """Training loss vs step for every run with a metrics.jsonl; None when there is none."""
+def loss_curves(evals: list[EvalSummary]) -> dict[str, tuple[list[int], list[float]]]:
+    """label -> (steps, losses) from each run's metrics.jsonl. A fine-tune of a base run starts
+    where its base stopped (the base's checkpoint step), so its curve continues the base's
+    instead of being drawn over it from step 0."""
+    from pvi_pipeline.evaluation.run_info import read_run_record
     from pvi_pipeline.training.metrics import read_metrics
 
     curves = {}
     for e in evals:
-        if e.run is not None:
-            rows = [r for r in read_metrics(e.run) if "step" in r and "loss" in r]
-            if rows:
-                curves[e.label] = ([r["step"] for r in rows], [r["loss"] for r in rows])
-    if not curves:
-        return None
+        if e.run is None:
+            continue
+        rows = [r for r in read_metrics(e.run) if "step" in r and "loss" in r]
+        if not rows:
+            continue
+        try:
+            base = read_run_record(e.run).get("base") or {}
+        except UserError:
+            base = {}
+        offset = int(base.get("checkpoint_step") or 0) if base.get("kind") == "run" else 0
+        curves[e.label] = ([offset + r["step"] for r in rows], [r["loss"] for r in rows])
+    return curves
+
+
+def loss_figure(curves: dict[str, tuple[list[int], list[float]]]):
+    """The loss chart: log y axis with 1-2-5 ticks labelled (a log axis with only decade ticks
+    shows one or two labels over a typical loss range)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import LogLocator, StrMethodFormatter
 
     fig, ax = plt.subplots(figsize=(5, 3.4))
     for label, (steps, losses) in curves.items():
         ax.plot(steps, losses, label=label)
-    ax.set_xlabel("step")
+    ax.set_xlabel("step (fine-tunes continue from their base's step)")
     ax.set_ylabel("flow-matching loss")
     ax.set_yscale("log")
+    ax.yaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    ax.yaxis.set_major_formatter(StrMethodFormatter("{x:g}"))
+    ax.yaxis.set_minor_formatter(StrMethodFormatter(""))
     ax.legend(fontsize=8)
     fig.tight_layout()
+    return fig
+
+
+def plot_losses(evals: list[EvalSummary], path: Path) -> Path | None:
+    """Training loss vs step for every run with a metrics.jsonl; None when there is none."""
+    curves = loss_curves(evals)
+    if not curves:
+        return None
+    import matplotlib.pyplot as plt
+
+    fig = loss_figure(curves)
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
@@ -299,7 +338,7 @@ def build_report(eval_dirs: list[str | Path], out: str | Path, baseline: str | N
         "# Evaluation report",
         "",
         f"Success rates (%) per task over {', '.join(map(str, n))} rollouts each, with Wilson 95 % intervals "
-        f"[lo–hi] and successes/rollouts. Bold: best per task. {UNSEEN_MARK}: a task the run never trained on. "
+        f"[lo–hi] and successes/rollouts. Bold: best per task, only where its interval lies above every other run's. {UNSEEN_MARK}: a task the run never trained on. "
         f"Δ: average success minus the baseline's ({baseline}), in percentage points; overlapping intervals "
         f"mean a difference is within noise. {FLOOR_COLUMN.capitalize()}: how often policies that do not try "
         "(zero, random and jittering joint targets, pooled) score a success on the task, with its Wilson 95 % "
