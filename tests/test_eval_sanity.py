@@ -55,15 +55,21 @@ def test_zero_and_random_policies_fail(tmp_path, policy):
     assert result.eval_info["overall"]["pc_success"] == 0.0
 
 
-def test_video_is_written_with_views_side_by_side_and_outcome_border(tmp_path):
+def test_video_is_written_with_views_side_by_side_caption_and_outcome_border(tmp_path):
+    from pvi_pipeline.evaluation.rollout import CAPTION_HEIGHT
+
     result = run_eval(_cfg(tmp_path, "vid", policy="expert", episodes=1, videos=1, max_steps=20))
     row = result.table.to_pylist()[0]
     assert row["video"] and not row["success"]  # 20 steps is too short to hand the cube over
     video = read_video(result.out / row["video"])
     h, w = SMALL
-    assert video.frames.shape == (row["steps"] + 1, h + 8, 3 * w + 8, 3)
+    assert video.frames.shape == (row["steps"] + 1, h + CAPTION_HEIGHT + 8, 3 * w + 8, 3)
     corner = video.frames[:, 1, 1].astype(int).mean(axis=0)
     assert corner[0] > 150 and corner[1] < 100  # red border: failure
+    # the caption strip under the views has text, and its step counter changes frame to frame
+    strip = video.frames[:, 4 + h : 4 + h + CAPTION_HEIGHT, 4 : 4 + 3 * w].astype(int)
+    assert (strip.max(axis=(1, 2, 3)) > 150).all()
+    assert np.abs(strip[0] - strip[-1]).max() > 100
     assert result.eval_info["per_task"][0]["metrics"]["video_paths"] == [row["video"]]
 
 

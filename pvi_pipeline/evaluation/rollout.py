@@ -42,6 +42,31 @@ def mark_outcome(frames: np.ndarray, success: bool) -> np.ndarray:
     return out
 
 
+CAPTION_HEIGHT = 26  # px: two lines of Pillow's default font under the views
+
+
+def add_caption(frames: np.ndarray, task: str, seed: int, success: bool, policy: str) -> np.ndarray:
+    """Frames [T, H, W, 3] with a caption strip below: the frame's step, task, seed, policy, the
+    outcome and what the border colour means (frame i shows the state after step i). The most
+    telling words come first, as narrow videos clip the end of a line."""
+    from PIL import Image, ImageDraw, ImageFont
+
+    t, h, w, _ = frames.shape
+    font = ImageFont.load_default()
+    colour = _SUCCESS_RGB if success else _FAILURE_RGB
+    outcome = f"{'SUCCESS' if success else 'FAILURE'} - border: green = success, red = failure"
+    out = np.concatenate([frames, np.zeros((t, CAPTION_HEIGHT, w, 3), dtype=np.uint8)], axis=1)
+    for i in range(t):
+        strip = Image.fromarray(out[i, h:])
+        draw = ImageDraw.Draw(strip)
+        draw.text(
+            (3, 1), f"step {i}/{t - 1} | {task} | seed {seed} | {policy}", fill=(235, 235, 235), font=font
+        )
+        draw.text((3, 13), outcome, fill=colour, font=font)
+        out[i, h:] = np.asarray(strip)
+    return out
+
+
 def run_rollout(env, policy, task, seed: int, max_steps: int, record: bool = False) -> RolloutResult:
     """Reset `env` with `seed`, step `policy` until the task succeeds or `max_steps` steps ran.
 

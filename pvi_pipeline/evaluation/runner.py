@@ -173,7 +173,7 @@ def _check_weights(cfg: EvalConfig, facts: dict, loaded: dict | None) -> None:
 def execute_unit(cfg_json: str, facts_json: str, unit: RolloutUnit) -> rollouts_io.RolloutRecord:
     """Run one rollout, write its video (if recorded) and commit its part file."""
     from pvi_pipeline.data.video import write_video
-    from pvi_pipeline.evaluation.rollout import mark_outcome, run_rollout
+    from pvi_pipeline.evaluation.rollout import add_caption, mark_outcome, run_rollout
     from pvi_pipeline.sim import get_task
 
     key = cfg_json + facts_json
@@ -194,7 +194,8 @@ def execute_unit(cfg_json: str, facts_json: str, unit: RolloutUnit) -> rollouts_
             / f"eval_episode_{unit.episode_ix}.mp4"
         )
         with replacing(Path(cfg.out) / rel, suffix=".tmp.mp4") as tmp:  # per-process temp name
-            write_video(tmp, mark_outcome(result.frames, result.success), fps=env.fps)
+            frames = add_caption(result.frames, unit.task, unit.seed, result.success, facts["label"])
+            write_video(tmp, mark_outcome(frames, result.success), fps=env.fps)
         video = str(rel)
     record = rollouts_io.RolloutRecord(
         task=unit.task,
