@@ -156,7 +156,9 @@ class LeRobotWriter:
                 fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError as err:
                 handle.close()
-                raise UserError(f"{self.root}: another LeRobotWriter (process) is writing this dataset") from err
+                raise UserError(
+                    f"{self.root}: another LeRobotWriter (process) is writing this dataset"
+                ) from err
             try:  # the holder before us removes the file on close: make sure ours is the live one
                 if os.stat(path).st_ino == os.fstat(handle.fileno()).st_ino:
                     return handle

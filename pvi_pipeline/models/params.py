@@ -10,6 +10,11 @@ branch. The VLM and the aux encoders are not part of the policy (frozen, outside
 counts are passed in (`pvi_pipeline.stages.params` computes them from transformers configs on the
 meta device). The baseline (`none`) uses no aux encoder, so its aux row is 0.
 
+Position-aware injection (`aux_grids=` passed through to make_method; `train --aux-positions`):
+its code `aux_projector.positions.*` counts in the Plug-in branch row, (V + T + H + W) x d_E per
+encoder (77,440 for V-JEPA2 ViT-g/384 in the paper's 3-view 8-frame window). Off by default, so
+the rows reproduce the paper's tables.
+
 ControlVLA: this implementation's branch is projector + 8 x (K_z, V_z) = 53.2 M; the paper's table
 reads 0.062 B. The remaining ~8.4 M is not explained by the paper's text (a 3-layer 2048-wide
 projector would fit it exactly); we keep the single-Linear projector the text describes.

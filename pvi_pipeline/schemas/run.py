@@ -70,6 +70,13 @@ class TrainConfig(_Strict):
     )
     zero_init: bool = Field(True, description="Zero-init the projector and injectors (ablation: False).")
     freeze_projector: bool = Field(False, description="Freeze the aux projector (ablation: True).")
+    aux_positions: bool = Field(
+        False,
+        description="Position-aware injection: learned view / time-step / patch-row / patch-column "
+        "embeddings added to each aux encoder's tokens before the (zero-init) projector, so the "
+        "branch can tell where a token came from; off = the paper's plain projector. Only for "
+        "methods with an aux projector.",
+    )
     dropout: float | None = Field(None, ge=0, lt=1, description="Override the preset's dropout (N1.5: 0.2).")
     mixed_precision: Literal["auto", "bf16", "no"] = Field(
         "auto", description="auto: bf16 autocast on CUDA, full fp32 on CPU."
@@ -91,6 +98,11 @@ class TrainConfig(_Strict):
         if self.method not in AUX_METHODS and self.aux:
             raise ValueError(
                 f"method '{self.method}' takes no auxiliary features: drop --aux {' '.join(self.aux)}"
+            )
+        if self.aux_positions and self.method not in AUX_METHODS:
+            raise ValueError(
+                f"--aux-positions adds a position code in front of the aux projector; method "
+                f"'{self.method}' has none (use it with {', '.join(AUX_METHODS)})"
             )
         if self.task_weights is not None and len(self.task_weights) != len(self.caches):
             raise ValueError(
@@ -123,6 +135,9 @@ class RunRecord(_Strict):
     head: dict  # ActionHeadConfig fields, resolved (architecture is taken from here on load)
     aux: list[str]  # resolved aux encoder names
     aux_dims: dict[str, int]
+    # --aux-positions: the token grid [views, time slots, patch rows, patch cols] of each aux
+    # encoder's cached tokens (their order in the cache); empty without it.
+    aux_grids: dict[str, list[int]] = Field(default_factory=dict)
     caches: list[CacheRef]
     base: BaseRef
     vlm: dict  # VLM spec of the cache

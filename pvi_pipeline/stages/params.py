@@ -2,6 +2,7 @@
 
     pvi-pipeline params --preset groot-n1.5 --method pvi --aux vjepa2-vitg-384
     pvi-pipeline params --all
+    pvi-pipeline params --method pvi --aux vjepa2-vitg-384 --aux-positions   # + the position code
 
 Everything is built on the meta device (no weights, no memory): the action head and method from
 pvi_pipeline.models; the VLM (Eagle 2.5 as in GR00T N1.5, lm_head counted as its own tensor) and
@@ -45,15 +46,48 @@ def vlm_params() -> int:
     return spec.num_params + language["vocab_size"] * language["hidden_size"]
 
 
+# The paper's window for --aux-positions grids: 3 camera views, 8 frames (PVI appendix).
+PAPER_VIEWS, PAPER_FRAMES = 3, 8
+
+
+def paper_aux_grids(aux: str) -> dict[str, list[int]]:
+    """{feature: [views, time slots, rows, cols]} of the `aux` choice's tokens in the paper's
+    window (3 views x 8 frames): e.g. V-JEPA2 ViT-g/384 [3, 4, 24, 24], DINOv2-giant [3, 1, 27, 27]."""
+    from pvi_pipeline.encoders import spec_from_preset
+    from pvi_pipeline.training.factory import aux_token_grid
+
+    grids = {}
+    for feature, enc in AUX_CHOICES[aux]:
+        spec = spec_from_preset(enc)
+        grids[feature] = aux_token_grid(spec, PAPER_FRAMES, spec.tokens(PAPER_FRAMES, PAPER_VIEWS), enc)
+    return grids
+
+
 def breakdown(
-    preset: str = "groot-n1.5", method: str = "pvi", aux: str = "vjepa2-vitg-384", **method_kwargs: Any
+    preset: str = "groot-n1.5",
+    method: str = "pvi",
+    aux: str = "vjepa2-vitg-384",
+    aux_positions: bool = False,
+    **method_kwargs: Any,
 ) -> dict[str, Any]:
-    """param_breakdown of `method` on `preset` with the `aux` encoder choice, frozen rows included."""
+    """param_breakdown of `method` on `preset` with the `aux` encoder choice, frozen rows included.
+
+    aux_positions: the position-aware aux projector (`train --aux-positions`) in the paper's
+    window; its code counts in the Plug-in branch row.
+    """
     from pvi_pipeline.errors import UserError
     from pvi_pipeline.models.params import param_breakdown
+    from pvi_pipeline.schemas.run import AUX_METHODS
 
     if aux not in AUX_CHOICES:
         raise UserError(f"--aux {aux!r} is not known; choose one of {', '.join(AUX_CHOICES)}")
+    if aux_positions:
+        if method not in AUX_METHODS:
+            raise UserError(
+                f"--aux-positions: method {method!r} has no aux projector to put a position code in "
+                f"front of (methods with one: {', '.join(AUX_METHODS)})"
+            )
+        method_kwargs["aux_grids"] = paper_aux_grids(aux)
     encoders = {feature: encoder_params(enc) for feature, enc in AUX_CHOICES[aux]}
     try:
         return param_breakdown(
@@ -68,6 +102,26 @@ def breakdown(
         raise UserError(str(err)) from err
 
 
+def positions_note(preset: str, method: str, aux: str) -> str:
+    """What --aux-positions adds to `method` (exact counts: the table rounds to 1e6)."""
+    from pvi_pipeline.models.injection import AuxPositions
+
+    grids = paper_aux_grids(aux)
+    widths = {f: encoder_params(enc)[1] for f, enc in AUX_CHOICES[aux]}
+    parts = [
+        f"{f} [{v} views, {t} time, {h} x {w} patches] -> ({v}+{t}+{h}+{w}) x {widths[f]} = "
+        f"{AuxPositions.num_params(grids[f], widths[f]):,}"
+        for f, (v, t, h, w) in grids.items()
+    ]
+    off = breakdown(preset, method, aux)["rows"]["Plug-in branch"]
+    on = breakdown(preset, method, aux, aux_positions=True)["rows"]["Plug-in branch"]
+    return (
+        f"aux positions ({method}, paper window {PAPER_VIEWS} views x {PAPER_FRAMES} frames): "
+        f"+{on['total'] - off['total']:,} trainable parameters in Plug-in branch ({'; '.join(parts)}); "
+        f"Plug-in branch {off['trainable']:,} | {off['total']:,} -> {on['trainable']:,} | {on['total']:,}"
+    )
+
+
 def command(
     preset: str = typer.Option("groot-n1.5", help="Action-head preset: groot-n1.5 or tiny."),
     method: str = typer.Option(
@@ -75,16 +129,35 @@ def command(
     ),
     aux: str = typer.Option("vjepa2-vitg-384", help="Aux encoder(s): vjepa2-vitg-384, dinov2-giant or both."),
     all_: bool = typer.Option(False, "--all", help="Print every method x encoder side by side."),
+    aux_positions: bool = typer.Option(
+        False,
+        "--aux-positions",
+        help="Count the position-aware aux projector (train --aux-positions) in the paper's window "
+        "(3 views x 8 frames), with a note of the exact extra parameters; `none` has no projector.",
+    ),
 ) -> None:
     """Print the parameter breakdown (billions, trainable | total) in the paper's supplementary layout."""
     from pvi_pipeline.models.injection import list_methods
     from pvi_pipeline.models.params import format_breakdowns
+    from pvi_pipeline.schemas.run import AUX_METHODS
 
     if all_:
         for aux_name in AUX_CHOICES:
-            columns = {m: breakdown(preset, m, aux_name) for m in list_methods()}
-            typer.echo(f"\n{preset}, aux = {aux_name} (none uses no aux encoder)")
+            columns = {
+                m: breakdown(preset, m, aux_name, aux_positions=aux_positions and m in AUX_METHODS)
+                for m in list_methods()
+            }
+            extra = ", aux positions on for the aux methods" if aux_positions else ""
+            typer.echo(f"\n{preset}, aux = {aux_name} (none uses no aux encoder{extra})")
             typer.echo(format_breakdowns(columns))
+            if aux_positions:
+                for m in list_methods():
+                    if m in AUX_METHODS:
+                        typer.echo(positions_note(preset, m, aux_name))
         return
-    typer.echo(f"{preset}, method = {method}, aux = {aux} (billions of parameters)")
-    typer.echo(format_breakdowns({f"{method}@{aux}": breakdown(preset, method, aux)}))
+    bd = breakdown(preset, method, aux, aux_positions=aux_positions)
+    extra = ", aux positions on" if aux_positions else ""
+    typer.echo(f"{preset}, method = {method}, aux = {aux}{extra} (billions of parameters)")
+    typer.echo(format_breakdowns({f"{method}@{aux}": bd}))
+    if aux_positions:
+        typer.echo(positions_note(preset, method, aux))

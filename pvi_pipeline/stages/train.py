@@ -3,6 +3,7 @@
     pvi-pipeline train --cache caches/demo --method base --out runs/base --steps 2000
     pvi-pipeline train --cache caches/demo --method pvi --init runs/base --aux vjepa2 --out runs/pvi
     pvi-pipeline train ... --out runs/pvi --resume             # continue from the last checkpoint
+    pvi-pipeline train ... --method pvi --aux-positions --out runs/pvi-pos   # position-aware projector
     pvi-pipeline train --cache caches/demo --method base --env-state --out runs/lowdim   # + object poses
     torchrun --nproc-per-node 2 -m pvi_pipeline train ...      # data parallel (gloo CPU / NCCL GPU)
 
@@ -63,6 +64,16 @@ def command(
     freeze_projector: bool = typer.Option(
         False, "--freeze-projector", help="Ablation: freeze the aux projector."
     ),
+    aux_positions: bool = typer.Option(
+        False,
+        "--aux-positions",
+        help="Position-aware injection (fine-tunes with an aux projector: pvi, concat, controlnet, "
+        "referencenet, controlvla): add learned view, time-step and patch row/column embeddings "
+        "to each aux encoder's tokens before the projector, so the branch knows where each token "
+        "came from (the DiT's cross-attention and V-JEPA2's RoPE tokens carry no position "
+        "otherwise). (V+T+H+W) x d_E parameters per encoder; the step-0 output still equals the "
+        "base. Default off: the paper's plain projector (not yet chosen by measurement).",
+    ),
     dropout: float = typer.Option(None, help="Override the preset's dropout (N1.5: 0.2)."),
     device: str = typer.Option(None, help="cpu | cuda (default: cuda if available)."),
     threads: int = typer.Option(
@@ -101,6 +112,7 @@ def command(
             env_state=env_state,
             zero_init=not no_zero_init,
             freeze_projector=freeze_projector,
+            aux_positions=aux_positions,
             dropout=dropout,
             torch_threads=threads,
         )

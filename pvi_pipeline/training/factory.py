@@ -49,20 +49,82 @@ def make_head(head_cfg: dict, device: torch.device | str = "cpu") -> torch.nn.Mo
 
 
 def make_policy(
-    method: str, head: torch.nn.Module, aux_dims: dict[str, int], zero_init: bool, freeze_projector: bool
+    method: str,
+    head: torch.nn.Module,
+    aux_dims: dict[str, int],
+    zero_init: bool,
+    freeze_projector: bool,
+    aux_grids: dict[str, list[int]] | None = None,
 ):
-    """(policy, trainable named parameters). `base`: the head itself with every parameter trainable."""
+    """(policy, trainable named parameters). `base`: the head itself with every parameter trainable.
+
+    aux_grids ({encoder: [V, T, H, W]}, from the run record): the position-aware aux projector
+    (`--aux-positions`); None: the paper's plain projector.
+    """
     if method == "base":
         head.requires_grad_(True)
         return head, list(head.named_parameters())
     from pvi_pipeline.models import make_method
 
     policy = make_method(
-        method, head, aux_dims=aux_dims, zero_init=zero_init, freeze_projector=freeze_projector
+        method,
+        head,
+        aux_dims=aux_dims,
+        zero_init=zero_init,
+        freeze_projector=freeze_projector,
+        aux_grids=aux_grids,
     )
     trainable = policy.trainable_named_parameters()
     trainable = list(trainable.items()) if isinstance(trainable, dict) else list(trainable)
     return policy, trainable
+
+
+def record_aux_grids(record) -> dict[str, list[int]] | None:
+    """The aux token grids a run's policy is built with: the record's, when it trained with
+    --aux-positions (None otherwise)."""
+    if not record.train.aux_positions:
+        return None
+    missing = sorted(set(record.aux) - set(record.aux_grids))
+    if missing:
+        raise UserError(
+            f"run record ({record.train.out}) trained with --aux-positions but has no token grid "
+            f"(aux_grids) for {missing}; the policy cannot be rebuilt"
+        )
+    return {a: list(record.aux_grids[a]) for a in record.aux}
+
+
+def aux_token_grid(spec, num_frames: int, num_tokens: int, where: str = "") -> list[int]:
+    """[views, time slots, patch rows, patch cols] of an encoder's `num_tokens` tokens per sample.
+
+    `spec`: an EncoderSpec or its dict (as the cache stores it). Per view an encoder returns
+    time slots x grid x grid tokens (`EncoderSpec.tokens_per_view`; row-major patches per slot,
+    slots in time order), views stacked: so views = num_tokens / tokens_per_view.
+    """
+    from pvi_pipeline.encoders.spec import EncoderSpec
+
+    prefix = f"{where}: " if where else ""
+    if isinstance(spec, dict):
+        try:
+            spec = EncoderSpec.from_dict(spec)
+        except (KeyError, TypeError, ValueError) as err:
+            raise UserError(
+                f"{prefix}encoder spec {spec.get('name', '?')!r} does not describe its token layout "
+                f"({type(err).__name__}: {err}); --aux-positions needs the patch size, crop, tubelet "
+                "size and frames of a real encoder (re-extract the cache with one)"
+            ) from err
+    per_view = spec.tokens_per_view(num_frames)
+    side = spec.grid
+    slots = per_view // (side * side) if side else 0
+    views = num_tokens // per_view if per_view else 0
+    grid = [views, slots, side, side]
+    if min(grid) < 1 or views * slots * side * side != num_tokens or slots * side * side != per_view:
+        raise UserError(
+            f"{prefix}encoder {spec.name!r}: {num_tokens} cached tokens per sample do not split into "
+            f"views x {slots} time slots x {side} x {side} patches ({per_view} tokens per view for "
+            f"{num_frames} frames, from its spec); the cache does not match its encoder spec, so "
+            "--aux-positions cannot tell where each token came from"
+        )
+    return grid
 
 
 def weights_identity(tensors: dict[str, torch.Tensor]) -> str:

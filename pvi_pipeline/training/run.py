@@ -31,6 +31,7 @@ from pvi_pipeline.training.factory import (
     load_state_strict,
     make_head,
     make_policy,
+    record_aux_grids,
     weights_identity,
 )
 
@@ -164,7 +165,12 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu", step: int 
                 f"{ckpt.model_file}: weights apply to base {meta_identity}, the recorded base is {identity}"
             )
         policy, trainable = make_policy(
-            train.method, head, record.aux_dims, train.zero_init, train.freeze_projector
+            train.method,
+            head,
+            record.aux_dims,
+            train.zero_init,
+            train.freeze_projector,
+            record_aux_grids(record),  # --aux-positions: the grids the run was trained with
         )
         _load_method_weights(policy, trainable, tensors, ckpt.model_file, train.method)
     policy.to(device).eval()

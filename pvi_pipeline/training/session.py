@@ -24,12 +24,14 @@ from pvi_pipeline.schemas.run import AUX_METHODS, BaseRef, CacheRef, RunRecord, 
 from pvi_pipeline.training import distributed
 from pvi_pipeline.training.checkpoint import last_checkpoint, newest_resumable, require_checkpoint
 from pvi_pipeline.training.factory import (
+    aux_token_grid,
     head_config_to_dict,
     load_groot_head,
     load_state_strict,
     make_head,
     make_head_config,
     make_policy,
+    record_aux_grids,
     weights_identity,
 )
 from pvi_pipeline.training.loop import LoopResult, train_loop
@@ -273,6 +275,22 @@ def _resolve_env_state(cfg: TrainConfig, stores, base: BaseRef, head_cfg: dict) 
     return head_cfg
 
 
+def _aux_grids(stores, aux: list[str]) -> dict[str, list[int]]:
+    """--aux-positions: [views, time slots, rows, cols] of each aux feature's cached tokens, from
+    the cache's encoder spec, window frames and feature shape; every cache must give the same."""
+    grids: dict[str, list[int]] = {}
+    for s in stores:
+        frames = int(s.window["num_frames"])
+        for a in aux:
+            grid = aux_token_grid(s.encoders[a], frames, int(s.features[a][0][0]), where=f"{s.path}: '{a}'")
+            if grids.setdefault(a, grid) != grid:
+                raise UserError(
+                    f"{s.path}: '{a}' tokens form the grid [views, time, rows, cols] = {grid}, but "
+                    f"{stores[0].path}'s form {grids[a]}; --aux-positions needs one layout in every cache"
+                )
+    return grids
+
+
 def prepare(cfg: TrainConfig, world_size: int = 1) -> Prepared:
     """All checks and the resolved record; touches nothing on disk."""
     stores = _open_caches(cfg)
@@ -292,6 +310,7 @@ def prepare(cfg: TrainConfig, world_size: int = 1) -> Prepared:
         head=head_cfg,
         aux=aux,
         aux_dims={a: int(first.features[a][0][-1]) for a in aux},  # [N, d_E]
+        aux_grids=_aux_grids(stores, aux) if cfg.aux_positions else {},
         caches=[CacheRef(path=str(Path(s.path).resolve()), fingerprint=s.fingerprint) for s in stores],
         base=base_ref,
         vlm=first.vlm,
@@ -384,7 +403,9 @@ def build_policy(cfg: TrainConfig, prepared: Prepared, rank: int, device: torch.
     head = make_head(record.head)
     if prepared.base_tensors is not None:
         load_state_strict(head, prepared.base_tensors, cfg.init)
-    policy, trainable = make_policy(cfg.method, head, record.aux_dims, cfg.zero_init, cfg.freeze_projector)
+    policy, trainable = make_policy(
+        cfg.method, head, record.aux_dims, cfg.zero_init, cfg.freeze_projector, record_aux_grids(record)
+    )
     policy.to(device)
     seed_everything(cfg.seed + 1_000_003 * rank)
     if cfg.method == "base":

@@ -2,6 +2,7 @@
 
     policy = make_method("pvi", head, aux_dims={"vjepa2": 1408})
     list_methods()  # ["none", "pvi", "concat", "controlnet", "referencenet", "controlvla"]
+    make_method("pvi", head, aux_dims={"vjepa2": 1408}, aux_grids={"vjepa2": [3, 4, 24, 24]})  # + positions
 
 A new method is one file in this folder (a subclass of InjectionMethod with `name`) plus one line
 in METHODS.
@@ -10,10 +11,10 @@ in METHODS.
 from __future__ import annotations
 
 import importlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
-from pvi_pipeline.models.injection.base import AuxProjector, InjectionMethod, zero_module
+from pvi_pipeline.models.injection.base import AuxPositions, AuxProjector, InjectionMethod, zero_module
 
 # registry name -> module in this package (imported when first asked for)
 METHODS: dict[str, str] = {
@@ -46,8 +47,13 @@ def make_method(
     freeze_projector: bool = False,
     gradient_checkpointing: bool = False,
     seed: int = 0,
+    aux_grids: Mapping[str, Sequence[int]] | None = None,
 ) -> InjectionMethod:
-    """Wrap a base FlowMatchingActionHead with method `name`; the trainable set is applied."""
+    """Wrap a base FlowMatchingActionHead with method `name`; the trainable set is applied.
+
+    aux_grids: {encoder: [views, time, rows, cols]} of each aux encoder's tokens: adds a learned
+    position code before the aux projector (AuxPositions); None keeps the paper's plain projector.
+    """
     cls = get_method_class(name)
     return cls.from_base(
         head,
@@ -56,10 +62,12 @@ def make_method(
         freeze_projector=freeze_projector,
         gradient_checkpointing=gradient_checkpointing,
         seed=seed,
+        aux_grids=aux_grids,
     )
 
 
 __all__ = [
+    "AuxPositions",
     "AuxProjector",
     "InjectionMethod",
     "get_method_class",

@@ -15,7 +15,8 @@ Contract (docs/contracts.md, models/):
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Mapping
+import math
+from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
 
 import torch
@@ -34,19 +35,96 @@ def zero_module(module: nn.Module) -> nn.Module:
     return module
 
 
+# Token layout of one encoder's cached tokens: views x time slots x patch rows x patch columns,
+# row-major in that order (the encoders' encode(): [B·V, T'·H·W] per view, views stacked).
+GRID_AXES = ("view", "time", "row", "col")
+
+
+class AuxPositions(nn.Module):
+    """Factorized learned position code of one encoder's tokens: view[V, d] + time[T, d] +
+    row[H, d] + col[W, d] (std 0.02), broadcast to the [V, T, H, W] grid and flattened in that
+    order, so token (v, t, h, w) at index ((v·T + t)·H + h)·W + w gets view[v] + time[t] + row[h]
+    + col[w]. Added to the tokens before the projector's Linear, whose zero init then still hides
+    it at step 0. Parameters: (V + T + H + W) · d.
+    """
+
+    def __init__(self, grid: Sequence[int], dim: int, *, generator: torch.Generator, std: float = 0.02):
+        super().__init__()
+        grid = tuple(int(g) for g in grid)
+        if len(grid) != len(GRID_AXES) or min(grid) < 1:
+            raise ValueError(
+                f"an aux token grid is [views, time, rows, cols] of positive sizes, got {list(grid)}"
+            )
+        self.grid = grid
+        device = torch.empty(0).device  # the caller's torch.device scope (meta for params)
+        for axis, size in zip(GRID_AXES, grid, strict=True):
+            # drawn on the CPU from a private generator: the other modules' seeded init is unchanged
+            value = torch.randn(size, dim, generator=generator, device="cpu") * std
+            setattr(self, axis, nn.Parameter(value.to(device)))
+
+    @staticmethod
+    def num_params(grid: Sequence[int], dim: int) -> int:
+        return sum(int(g) for g in grid) * int(dim)
+
+    @property
+    def num_tokens(self) -> int:
+        return math.prod(self.grid)
+
+    def code(self) -> Tensor:
+        """[V·T·H·W, d]: the code of every token, in the encoder's token order."""
+        v, t, h, w = self.view, self.time, self.row, self.col
+        grid = (
+            v[:, None, None, None] + t[None, :, None, None] + h[None, None, :, None] + w[None, None, None, :]
+        )
+        return grid.reshape(self.num_tokens, -1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.code().to(x.dtype)
+
+
 class AuxProjector(nn.Module):
     """One Linear(d_E -> out_dim) per aux encoder; tokens of all encoders concatenated on the sequence.
 
     forward({name: [B, N_name, d_name]}) -> [B, sum N, out_dim], encoders in sorted-name order.
+
+    `grids` ({name: [V, T, H, W]}, optional): a learned position code per encoder (AuxPositions,
+    `positions.<name>.{view,time,row,col}`) added to its tokens before the Linear, so the
+    cross-attention that reads the projected tokens can tell where each came from. Without it
+    the module and its parameter names are the paper's plain projector.
     """
 
-    def __init__(self, aux_dims: Mapping[str, int], out_dim: int, *, zero: bool):
+    def __init__(
+        self,
+        aux_dims: Mapping[str, int],
+        out_dim: int,
+        *,
+        zero: bool,
+        grids: Mapping[str, Sequence[int]] | None = None,
+        seed: int = 0,
+    ):
         super().__init__()
         if not aux_dims:
             raise ValueError("this injection method needs aux_dims, e.g. {'vjepa2': 1408}")
         self.proj = nn.ModuleDict({name: nn.Linear(dim, out_dim) for name, dim in sorted(aux_dims.items())})
         if zero:
             zero_module(self.proj)
+        if grids is not None:
+            if set(grids) != set(aux_dims):
+                raise ValueError(
+                    f"aux position grids are given for {sorted(grids)}, the aux encoders are {sorted(aux_dims)}"
+                )
+            generator = torch.Generator().manual_seed(seed)
+            self.positions = nn.ModuleDict(
+                {
+                    name: AuxPositions(grids[name], dim, generator=generator)
+                    for name, dim in sorted(aux_dims.items())
+                }
+            )
+
+    @property
+    def grids(self) -> dict[str, list[int]] | None:
+        positions = getattr(self, "positions", None)
+        return None if positions is None else {n: list(p.grid) for n, p in positions.items()}
 
     def forward(self, aux: Mapping[str, Tensor]) -> Tensor:
         missing = sorted(set(self.proj) - set(aux))
@@ -54,6 +132,7 @@ class AuxProjector(nn.Module):
             raise KeyError(
                 f"batch['aux'] lacks encoder(s) {missing}; it has {sorted(aux)}; the method was built for {sorted(self.proj)}"
             )
+        positions = getattr(self, "positions", None)
         tokens = []
         for name, layer in self.proj.items():
             x = aux[name]
@@ -61,7 +140,16 @@ class AuxProjector(nn.Module):
                 raise ValueError(
                     f"batch['aux'][{name!r}] has shape {tuple(x.shape)}; expected [B, N, {layer.in_features}]"
                 )
-            tokens.append(layer(x.to(layer.weight.dtype)))
+            x = x.to(layer.weight.dtype)
+            if positions is not None:
+                pos = positions[name]
+                if x.shape[1] != pos.num_tokens:
+                    raise ValueError(
+                        f"batch['aux'][{name!r}] has {x.shape[1]} tokens; the position code was built for "
+                        f"the grid [views, time, rows, cols] = {list(pos.grid)} = {pos.num_tokens} tokens"
+                    )
+                x = pos(x)
+            tokens.append(layer(x))
         return torch.cat(tokens, dim=1)
 
 
@@ -86,6 +174,7 @@ class InjectionMethod(nn.Module):
         freeze_projector: bool = False,
         gradient_checkpointing: bool = False,
         seed: int = 0,
+        aux_grids: Mapping[str, Sequence[int]] | None = None,
     ):
         super().__init__()
         self.head = head
@@ -93,9 +182,16 @@ class InjectionMethod(nn.Module):
         self.aux_dims = dict(sorted((aux_dims or {}).items()))
         self.zero_init = zero_init
         self.freeze_projector = freeze_projector
+        # {name: [V, T, H, W]}: position-aware aux projector (None: the paper's plain projector)
+        self.aux_grids = None if aux_grids is None else {n: [int(g) for g in v] for n, v in aux_grids.items()}
+        self.seed = seed
         param = next(head.parameters())
         with _new_module_scope(param.device, seed):
             self.build()
+        if self.aux_grids is not None and not isinstance(getattr(self, "aux_projector", None), AuxProjector):
+            raise ValueError(
+                f"method {self.name!r} has no aux projector, so it takes no aux position grids (aux_grids)"
+            )
         self.to(param.dtype)
         self.enable_gradient_checkpointing(gradient_checkpointing)
 
@@ -119,7 +215,7 @@ class InjectionMethod(nn.Module):
     def make_aux_projector(self, out_dim: int, *, zero_when_zero_init: bool) -> AuxProjector:
         # A frozen projector keeps its random init: frozen at zero it would cut the aux features off.
         zero = zero_when_zero_init and self.zero_init and not self.freeze_projector
-        return AuxProjector(self.aux_dims, out_dim, zero=zero)
+        return AuxProjector(self.aux_dims, out_dim, zero=zero, grids=self.aux_grids, seed=self.seed)
 
     def make_branch(self) -> DiT:
         return DiT(self.cfg)
@@ -143,7 +239,11 @@ class InjectionMethod(nn.Module):
 
     def frozen_modules(self) -> list[str]:
         """Module paths whose parameters are frozen (and kept in eval mode); everything else trains."""
-        return ["aux_projector"] if self.freeze_projector and hasattr(self, "aux_projector") else []
+        if not (self.freeze_projector and hasattr(self, "aux_projector")):
+            return []
+        # A position code (aux_grids) keeps training under a frozen projector: it is learned input
+        # code in front of the projection, not part of W_proj.
+        return ["aux_projector.proj"] if self.aux_grids is not None else ["aux_projector"]
 
     def base_derived_modules(self) -> list[str]:
         """Frozen modules whose weights come from the base head (not stored in a method checkpoint)."""
