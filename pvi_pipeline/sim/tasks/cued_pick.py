@@ -68,7 +68,8 @@ class CuedPick(Task):
     spec = TaskSpec(
         name="cued_pick",
         family="memory",
-        instruction="pick up the cube on the side where the lamp lit up",
+        # The same words for both sides, and only words the tiny VLM's vocabulary has.
+        instruction="pick up the target cube with the arm on its side",
         max_steps=280,
     )
     env_bodies = (cube("left"), cube("right"))
