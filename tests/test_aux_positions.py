@@ -19,7 +19,7 @@ from pvi_pipeline.models.injection import AuxPositions, AuxProjector
 from pvi_pipeline.schemas.run import AUX_METHODS, TrainConfig
 
 sys.path.insert(0, str(Path(__file__).parent))
-from train_helpers import shared_base_run, shared_cache  # noqa: E402
+from train_helpers import finetune_cfg, shared_base_run, shared_cache  # noqa: E402
 
 ZERO_INIT_EQUIVALENT = ["pvi", "controlnet", "controlvla"]
 # make_batch's aux tokens: dinov2 5 tokens, vjepa2 8 tokens
@@ -266,20 +266,7 @@ def base_run(tmp_path_factory) -> Path:
 
 
 def _cfg(cache, out, **kw) -> TrainConfig:
-    base = dict(
-        caches=[str(cache)],
-        method="pvi",
-        out=str(out),
-        steps=3,
-        batch_size=2,
-        lr=1e-3,
-        warmup_ratio=0.0,
-        checkpoint_every=3,
-        log_every=1,
-        seed=5,
-        torch_threads=1,
-    )
-    return TrainConfig(**(base | kw))
+    return finetune_cfg(cache, out, **kw)
 
 
 def test_train_with_positions_saves_and_load_run_reloads_bit_exactly(demo_cache, base_run, tmp_path):

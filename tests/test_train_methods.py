@@ -21,7 +21,7 @@ from pvi_pipeline.training.run import load_run
 from pvi_pipeline.training.session import build_policy, make_loader, prepare, train
 
 sys.path.insert(0, str(Path(__file__).parent))
-from train_helpers import shared_base_run, shared_cache  # noqa: E402
+from train_helpers import finetune_cfg, shared_base_run, shared_cache  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -35,20 +35,7 @@ def base_run(tmp_path_factory) -> Path:
 
 
 def _cfg(cache, out, **kw) -> TrainConfig:
-    base = dict(
-        caches=[str(cache)],
-        method="pvi",
-        out=str(out),
-        steps=3,
-        batch_size=2,
-        lr=1e-3,
-        warmup_ratio=0.0,  # the default warmup makes step 1's LR 0: nothing would move
-        checkpoint_every=3,
-        log_every=1,
-        seed=5,
-        torch_threads=1,
-    )
-    return TrainConfig(**(base | kw))
+    return finetune_cfg(cache, out, **kw)
 
 
 def _bytes(t: torch.Tensor) -> bytes:

@@ -84,3 +84,23 @@ def shared_base_run(tmp_path_factory) -> Path:
 
 def entry_cmd(*args: str) -> list[str]:
     return [sys.executable, str(ENTRY), *args]
+
+
+def finetune_cfg(cache, out, **kw):
+    """A 3-step PVI fine-tune config on `cache` (tests override fields with kw)."""
+    from pvi_pipeline.schemas.run import TrainConfig
+
+    base = dict(
+        caches=[str(cache)],
+        method="pvi",
+        out=str(out),
+        steps=3,
+        batch_size=2,
+        lr=1e-3,
+        warmup_ratio=0.0,  # the default warmup makes step 1's LR 0: nothing would move
+        checkpoint_every=3,
+        log_every=1,
+        seed=5,
+        torch_threads=1,
+    )
+    return TrainConfig(**(base | kw))
