@@ -79,6 +79,6 @@ def _floor_lines(runs: dict, tasks: list[str]) -> list[str]:
         above = [name for name, run in runs.items() if run["tasks"][task]["ci95"][0] > floor["ci95"][1]]
         lines.append(
             f"chance floor {task}: {floor['successes']}/{floor['n']} (<= {floor['ci95'][1]:.1f} %, "
-            f"zero + random + jitter); above it: {', '.join(above) or 'none'}"
+            f"zero + random + jitter); runs above it: {', '.join(repr(a) for a in above) or 'no run'}"
         )
     return lines
