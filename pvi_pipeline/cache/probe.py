@@ -87,18 +87,22 @@ def load_probe_data(store, features: list[str], max_samples: int, seed: int):
         manifest.column("dataset_index").to_numpy()[pick] * 1_000_000
         + manifest.column("episode_index").to_numpy()[pick]
     )
+    from pvi_pipeline.cache.loader import to_torch
+
     logical = {name: store.layout.features[name].logical_dtype for name in features}
     out = {name: [] for name in [*features, ENV_STATE_FEATURE, "state"]}
+    order = []  # positions in `pick` of the rows in the order they are read
     for unit in dict.fromkeys(units):
-        mine = rows[units == unit]
-        arrays = store.read_unit(unit, [*features, ENV_STATE_FEATURE, "state"])
-        for name in out:
-            values = arrays[name][mine]
-            if logical.get(name) == "bfloat16":  # stored as the top 16 bits of a float32
-                values = (values.astype(np.uint32) << 16).view(np.float32)
+        mine = np.flatnonzero(units == unit)
+        order.append(mine)
+        for name in out:  # only the drawn rows (large features: one chunk file per sample)
+            values = store.array(name, unit).oindex[rows[mine]]
+            if name in logical:
+                values = to_torch(np.ascontiguousarray(values), logical[name]).float().numpy()
             out[name].append(np.asarray(values, dtype=np.float32))
     stacked = {name: np.concatenate(parts) for name, parts in out.items()}
     feats = {name: stacked[name] for name in features}
+    episodes = episodes[np.concatenate(order)]
     return feats, stacked[ENV_STATE_FEATURE], stacked["state"], episodes
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pvi_pipeline.atomic import replacing, write_json_atomic  # noqa: F401 (the data layer's writers use fmt.write_json_atomic)
+from pvi_pipeline.atomic import replacing
 from pvi_pipeline.errors import UserError
 
 V30 = "v3.0"

@@ -32,7 +32,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pvi_pipeline.atomic import replacing
+from pvi_pipeline.atomic import replacing, write_json_atomic
 from pvi_pipeline.data import lerobot_format as fmt
 from pvi_pipeline.data.lerobot_format import DatasetError
 from pvi_pipeline.data.stats import compute_stats, image_stats, merge_image_stats
@@ -123,7 +123,7 @@ class LeRobotWriter:
             self._lock.close()
             raise
         self._remove_uncommitted()
-        fmt.write_json_atomic(self.root / fmt.WRITER_FILE, schema.to_dict())
+        write_json_atomic(self.root / fmt.WRITER_FILE, schema.to_dict())
 
     def _check_can_continue(self, resume: bool) -> None:
         schema_path = self.root / fmt.WRITER_FILE
@@ -333,7 +333,7 @@ class LeRobotWriter:
             "stats": {k: compute_stats(v) for k, v in vectors.items()},
         }
         # The commit record goes last: an episode exists only once it is here.
-        fmt.write_json_atomic(self.root / fmt.COMMITS_DIR / f"episode_{ep:06d}.json", record)
+        write_json_atomic(self.root / fmt.COMMITS_DIR / f"episode_{ep:06d}.json", record)
         self._records.append(record)
         return ep
 
@@ -439,14 +439,14 @@ class LeRobotWriter:
         fmt.write_parquet_atomic(
             self.root / fmt.EPISODES_PATH_V30.format(chunk_index=0, file_index=0), self._episodes_table(tasks)
         )
-        fmt.write_json_atomic(meta / "stats.json", self._aggregate_stats())
+        write_json_atomic(meta / "stats.json", self._aggregate_stats())
         seeds = {
             "episodes": [
                 {"episode_index": r["episode_index"], "task": r["task"], "seed": r["seed"], **r["extra"]}
                 for r in self._records
             ]
         }
-        fmt.write_json_atomic(self.root / fmt.SEEDS_FILE, seeds)
+        write_json_atomic(self.root / fmt.SEEDS_FILE, seeds)
         total = self._records[-1]["dataset_to_index"]
         info = {
             "codebase_version": fmt.V30,
@@ -463,7 +463,7 @@ class LeRobotWriter:
             "video_path": fmt.VIDEO_PATH_V30 if self.schema.views else None,
             "features": self._features(),
         }
-        fmt.write_json_atomic(meta / "info.json", info)
+        write_json_atomic(meta / "info.json", info)
         return self.root
 
     def __enter__(self) -> LeRobotWriter:

@@ -20,6 +20,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
+from pvi_pipeline.atomic import write_text_atomic
 from pvi_pipeline.errors import UserError
 
 MODEL_FILE = "model.safetensors"
@@ -60,15 +61,14 @@ class Checkpoint:
         recorded by eval so that a resumed eval never mixes rollouts of different weights."""
         import hashlib
 
-        h = hashlib.sha256()
         with open(self.model_file, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-        return {"step": self.step, "weights_sha256": h.hexdigest()[:16]}
+            return {"step": self.step, "weights_sha256": hashlib.file_digest(f, "sha256").hexdigest()[:16]}
 
-    def load_training_state(self) -> dict:
+    def load_training_state(self, mmap: bool = False) -> dict:
+        """mmap: map the file instead of reading it (a cheap check that it opens; torch finds a
+        truncated zip at once)."""
         # Our own file (optimizer state, RNG states, loader position): not an untrusted download.
-        return torch.load(self.state_file, map_location="cpu", weights_only=False)
+        return torch.load(self.state_file, map_location="cpu", weights_only=False, mmap=mmap)
 
 
 def _fsync_dir(path: Path) -> None:
@@ -120,10 +120,7 @@ def save_checkpoint(
         shutil.rmtree(old, ignore_errors=True)
     else:
         tmp.rename(final)
-    last_tmp = ckpt_root / f"{TMP_PREFIX}{LAST_FILE}-{os.getpid()}"
-    last_tmp.write_text(step_dirname(step) + "\n")
-    _fsync_file(last_tmp)
-    os.replace(last_tmp, ckpt_root / LAST_FILE)
+    write_text_atomic(ckpt_root / LAST_FILE, step_dirname(step) + "\n", fsync=True)
     _fsync_dir(ckpt_root)
     return Checkpoint(step, final)
 
@@ -162,16 +159,18 @@ def last_checkpoint(ckpt_root: Path) -> Checkpoint | None:
 
 
 def newest_resumable(ckpt_root: Path) -> Checkpoint | None:
-    """For --resume: the newest checkpoint whose weights and training state both load.
+    """For --resume: the newest checkpoint whose weights and training state both open (the
+    weights' safetensors header is checked by list_checkpoints, the training state is mapped, not
+    read: the loop loads the one chosen).
 
-    A newer one that does not load (a truncated copy, a disk error) is named on stderr and
+    A newer one that does not open (a truncated copy, a disk error) is named on stderr and
     skipped; it stays on disk for inspection until the run saves that step again. None when the
     run has no checkpoint yet (killed before the first); UserError when none of them loads.
     """
     found = list_checkpoints(ckpt_root)
     for ckpt in reversed(found):
         try:
-            ckpt.load_weights("cpu"), ckpt.load_training_state()
+            ckpt.load_training_state(mmap=True)
         except Exception as err:  # noqa: BLE001 - any unreadable file means: try an older one
             print(
                 f"warning: {ckpt.path}: cannot resume from it ({type(err).__name__}: {err}); "

@@ -121,11 +121,6 @@ class AuxProjector(nn.Module):
                 }
             )
 
-    @property
-    def grids(self) -> dict[str, list[int]] | None:
-        positions = getattr(self, "positions", None)
-        return None if positions is None else {n: list(p.grid) for n, p in positions.items()}
-
     def forward(self, aux: Mapping[str, Tensor]) -> Tensor:
         missing = sorted(set(self.proj) - set(aux))
         if missing:
