@@ -99,3 +99,11 @@ def test_tasks_command_shows_the_floor():
     lines = {line.split()[0]: line for line in result.output.splitlines() if line.strip()}
     for task in list_tasks():
         assert format_floor(chance_floor(task)) in lines[task]
+
+
+def test_tasks_command_shows_the_current_frame_ceiling_of_memory_tasks():
+    result = CliRunner().invoke(app, ["tasks"])
+    lines = {line.split()[0]: line for line in result.output.splitlines() if line.strip()}
+    assert "current-frame ceiling" in lines["name"]
+    assert "  50%  " in lines["cued_pick"]  # the side is a guess at the decision step
+    assert "  -  " in lines["press_button"]  # the current frame suffices

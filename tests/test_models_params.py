@@ -57,3 +57,17 @@ def test_params_command_prints_the_table():
     assert "20.84%" in lines["Trainable ratio"]
     bad = CliRunner().invoke(app, ["params", "--aux", "clip"])
     assert bad.exit_code != 0
+
+
+def test_tiny_preset_prints_millions_instead_of_zero_billions():
+    app = typer.Typer()
+    app.command("params")(params_stage.command)
+    app.command("other")(lambda: None)
+    result = CliRunner().invoke(app, ["params", "--preset", "tiny"])
+    assert result.exit_code == 0, result.output
+    lines = {line.split("  ")[0]: line for line in result.output.splitlines()}
+    assert "(M params)" in result.output
+    bd = params_stage.breakdown("tiny", "pvi", "vjepa2-vitg-384")
+    dit = bd["rows"]["Main DiT"]["total"]
+    assert dit > 0 and f"{dit / 1e6:.3f}" in lines["Main DiT"]
+    assert "(B params)" in CliRunner().invoke(app, ["params"]).output

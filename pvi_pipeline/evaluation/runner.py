@@ -251,6 +251,10 @@ def _run_eval_owned(cfg: EvalConfig, out: Path, on_record) -> EvalResult:
     prior = [r for r in rollouts_io.read_parts(out) if (r.task, r.episode_ix) in planned]
     start = time.perf_counter()
     cfg_json, facts_json = cfg.model_dump_json(), json.dumps(facts, sort_keys=True)
+    if cfg.progress:
+        from pvi_pipeline.evaluation.summary import eval_summary
+
+        print(eval_summary(cfg, facts, len(todo), len(prior)), flush=True)
     with _Progress(cfg, total=len(todo) + len(prior), prior=prior) as progress:
         for record in _execute(cfg, cfg_json, facts_json, todo):
             progress.update(record)

@@ -176,17 +176,32 @@ def param_breakdown(
     }
 
 
+def breakdown_unit(columns: Mapping[str, Mapping[str, Any]]) -> tuple[str, float]:
+    """("B", 1e9) as the paper prints, or ("M", 1e6) when some non-zero count would print as 0.000 B
+    (the tiny preset's action head)."""
+    counts = [
+        r[k]
+        for bd in columns.values()
+        for r in (*bd["rows"].values(), bd["total"])
+        for k in ("trainable", "total")
+        if r[k]
+    ]
+    return ("M", 1e6) if counts and min(counts) < 5e5 else ("B", 1e9)
+
+
 def format_breakdowns(columns: Mapping[str, Mapping[str, Any]]) -> str:
-    """A text table, one `trainable | total` column (billions) per breakdown, side by side."""
+    """A text table, one `trainable | total` column per breakdown, side by side, in billions
+    (or millions, see `breakdown_unit`; the unit is named in the header)."""
     names = list(columns)
+    unit, scale = breakdown_unit(columns)
     width = max(15, *(len(n) for n in names))
     lines = ["Quantity".ljust(16) + "".join(n.center(width + 2) for n in names)]
-    lines.append(" " * 16 + "".join("train | total".center(width + 2) for _ in names))
+    lines.append(f"({unit} params)".ljust(16) + "".join("train | total".center(width + 2) for _ in names))
     for row in (*ROWS, "Total model"):
         cells = []
         for bd in columns.values():
             r = bd["total"] if row == "Total model" else bd["rows"][row]
-            cells.append(f"{r['trainable'] / 1e9:.3f} | {r['total'] / 1e9:.3f}".center(width + 2))
+            cells.append(f"{r['trainable'] / scale:.3f} | {r['total'] / scale:.3f}".center(width + 2))
         lines.append(row.ljust(16) + "".join(cells))
     lines.append(
         "Trainable ratio".ljust(16)

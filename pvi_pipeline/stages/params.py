@@ -136,7 +136,8 @@ def command(
         "(3 views x 8 frames), with a note of the exact extra parameters; `none` has no projector.",
     ),
 ) -> None:
-    """Print the parameter breakdown (billions, trainable | total) in the paper's supplementary layout."""
+    """Print the parameter breakdown (trainable | total, in billions as the paper does; millions when
+    the tiny head would round to 0.000 B) in the paper's supplementary layout."""
     from pvi_pipeline.models.injection import list_methods
     from pvi_pipeline.models.params import format_breakdowns
     from pvi_pipeline.schemas.run import AUX_METHODS
@@ -157,7 +158,7 @@ def command(
         return
     bd = breakdown(preset, method, aux, aux_positions=aux_positions)
     extra = ", aux positions on" if aux_positions else ""
-    typer.echo(f"{preset}, method = {method}, aux = {aux}{extra} (billions of parameters)")
+    typer.echo(f"{preset}, method = {method}, aux = {aux}{extra}")
     typer.echo(format_breakdowns({f"{method}@{aux}": bd}))
     if aux_positions:
         typer.echo(positions_note(preset, method, aux))

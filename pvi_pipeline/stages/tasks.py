@@ -19,8 +19,9 @@ def expert_success() -> dict[str, dict]:
 def command(
     names: bool = typer.Option(False, "--names", help="Print only the task names, one per line."),
 ) -> None:
-    """List the MuJoCo ALOHA task suite: name, family, instruction, episode length, expert success
-    and chance floor (zero/random/jitter successes pooled, with the Wilson 95 % upper bound)."""
+    """List the MuJoCo ALOHA task suite: name, family, instruction, episode length, expert success,
+    chance floor (zero/random/jitter successes pooled, with the Wilson 95 % upper bound) and, for
+    memory tasks, the current-frame ceiling (the best a policy without history can do)."""
     from pvi_pipeline.sim import get_task, list_tasks
     from pvi_pipeline.sim.floors import chance_floor, format_floor
 
@@ -29,13 +30,14 @@ def command(
             typer.echo(name)
         return
     measured = expert_success()
-    rows = [("name", "family", "steps", "expert", "chance floor", "instruction")]
+    rows = [("name", "family", "steps", "expert", "chance floor", "current-frame ceiling", "instruction")]
     for name in list_tasks():
         spec = get_task(name)
         entry = measured.get(name)
         success = f"{entry['success_rate']:.0%} ({entry['seeds']})" if entry else "n/a"
         floor = format_floor(chance_floor(name))
-        rows.append((spec.name, spec.family, str(spec.max_steps), success, floor, spec.instruction))
+        ceiling = "-" if spec.current_frame_ceiling is None else f"{spec.current_frame_ceiling:.0%}"
+        rows.append((spec.name, spec.family, str(spec.max_steps), success, floor, ceiling, spec.instruction))
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]) - 1)]
     for row in rows:
         typer.echo(

@@ -37,12 +37,15 @@ PICK_QUAT = {"left": rot_y(IDENTITY, 60.0), "right": rot_y(IDENTITY, -60.0)}
 
 @dataclass(frozen=True)
 class TaskSpec:
-    """Registry entry. max_steps: episode length at 50 Hz."""
+    """Registry entry. max_steps: episode length at 50 Hz. current_frame_ceiling: the best success
+    rate a policy that sees only the current frame and state can reach, where the task makes the
+    current frame insufficient (memory tasks); None where the current frame suffices."""
 
     name: str
     family: str
     instruction: str
     max_steps: int
+    current_frame_ceiling: float | None = None
 
 
 @dataclass

@@ -71,6 +71,7 @@ class CuedPick(Task):
         # The same words for both sides, and only words the tiny VLM's vocabulary has.
         instruction="pick up the target cube with the arm on its side",
         max_steps=280,
+        current_frame_ceiling=0.5,  # a guess of the side (module docstring)
     )
     env_bodies = (cube("left"), cube("right"))
 
