@@ -194,3 +194,25 @@ def test_a_resumed_eval_never_mixes_weights(runs, tmp_path):
     result = run_eval(more, overwrite=True)
     assert result.ran == 3  # nothing kept from the step-2 weights
     assert json.loads((tmp_path / "ev" / "eval_config.json").read_text())["checkpoint"]["step"] == 4
+
+
+def test_temporal_ensemble_averages_the_overlapping_chunks_oldest_first(runs):
+    from pvi_pipeline.sim import get_task, make_env
+
+    _, base, _ = runs
+    policy = RunPolicy.from_run(base, action_steps=4, sample_steps=2, ensemble=0.5)
+    env = make_env(helpers.TASK, image_size=helpers.IMAGE_SIZE, render=True)
+    obs = env.reset(EVAL_SEED_BASE + 3)
+    policy.reset(env, get_task(helpers.TASK), EVAL_SEED_BASE + 3)
+    for t in range(6):
+        action = policy.act(obs)
+        obs = env.step(action)
+    env.close()
+    assert len(policy.plan_s) == 2  # chunks planned at steps 0 and 4, both still cover step 5
+    (t0, c0), (t4, c4) = policy.chunks
+    assert (t0, t4) == (0, 4) and c0.shape == (16, 14)
+    w = np.exp(-0.5 * np.arange(2))  # the oldest chunk weighs most (ACT)
+    np.testing.assert_allclose(action, (w[0] * c0[5] + w[1] * c4[1]) / w.sum(), rtol=1e-6, atol=1e-6)
+    assert not np.allclose(action, c4[1])  # it is not just the newest chunk's action
+    with pytest.raises(UserError, match=">= 0"):
+        RunPolicy.from_run(base, action_steps=4, ensemble=-1.0)

@@ -40,6 +40,12 @@ class EvalConfig(BaseModel):
     )
     action_steps: int = Field(DEFAULT_ACTION_STEPS, ge=1, description="actions executed per predicted chunk")
     sample_steps: int = Field(4, ge=1, description="Euler steps K of the flow-matching sampler")
+    temporal_ensemble: float | None = Field(
+        None,
+        ge=0,
+        description="ACT temporal ensembling: average the overlapping chunks' actions with weights "
+        "exp(-m * i), oldest first (ACT: m = 0.01 with --action-steps 1); None: execute chunks as predicted",
+    )
     image_size: tuple[int, int] | None = Field(
         None, description="(H, W) rendered per camera; default: the training dataset's size, else 240x320"
     )
@@ -60,6 +66,8 @@ class EvalConfig(BaseModel):
             raise ValueError(f"--run and --policy {self.policy} are exclusive")
         if self.policy != "run" and self.server:
             raise ValueError(f"--server and --policy {self.policy} are exclusive")
+        if self.temporal_ensemble is not None and (self.server or self.policy != "run"):
+            raise ValueError("--temporal-ensemble applies to a run evaluated in-process (not --server or --policy)")
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"tasks listed twice: {self.tasks}")
         return self

@@ -152,6 +152,7 @@ def make_policy(cfg: EvalConfig, facts: dict):
             cfg.run,
             action_steps=cfg.action_steps,
             sample_steps=cfg.sample_steps,
+            ensemble=cfg.temporal_ensemble,
             device=cfg.device,
             step=step,
         )

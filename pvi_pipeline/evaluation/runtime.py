@@ -11,6 +11,11 @@ timestamps, the encoders and the VLM run on it as `cache.features.extract_episod
 runs them (same view order, same [B, V, T, H, W, 3] layout, the anchor frame for the VLM), the
 state is normalized with the run's stats, `policy.sample` draws an action chunk with K Euler
 steps, and the first `action_steps` actions (unnormalized) are executed before planning again.
+
+With `ensemble` (ACT's temporal ensembling, Zhao et al. 2023) a chunk is still sampled every
+`action_steps` steps, but the action executed at step t is the weighted mean of what every stored
+chunk that covers t predicts for t, weights exp(-ensemble * i) with i = 0 the oldest chunk (ACT:
+m = 0.01, one chunk per step). Overlapping plans smooth the hand-offs between chunks.
 """
 
 from __future__ import annotations
@@ -176,6 +181,7 @@ class RunPolicy:
         *,
         action_steps: int,
         sample_steps: int,
+        ensemble: float | None = None,
         name: str = "run",
         device: str = "cpu",
     ):
@@ -186,7 +192,9 @@ class RunPolicy:
             )
         self.policy, self.stats, self.window = policy, stats, window_spec
         self.encoders, self.vlm = encoders, vlm
-        self.action_steps, self.sample_steps = action_steps, sample_steps
+        if ensemble is not None and ensemble < 0:
+            raise UserError(f"--temporal-ensemble {ensemble}: the weight decay m must be >= 0 (ACT: 0.01)")
+        self.action_steps, self.sample_steps, self.ensemble = action_steps, sample_steps, ensemble
         self.name, self.device = name, torch.device(device)
         self.plan_s: list[float] = []  # wall time of each planning call (encoders + sampling)
 
@@ -197,6 +205,7 @@ class RunPolicy:
         *,
         action_steps: int,
         sample_steps: int = 4,
+        ensemble: float | None = None,
         device: str = "cpu",
         step: int | None = None,
     ):
@@ -217,6 +226,7 @@ class RunPolicy:
             vlm,
             action_steps=action_steps,
             sample_steps=sample_steps,
+            ensemble=ensemble,
             name=Path(run_dir).name,
             device=device,
         )
@@ -236,6 +246,7 @@ class RunPolicy:
             self.vlm,
             action_steps=action_steps or self.action_steps,
             sample_steps=sample_steps or self.sample_steps,
+            ensemble=self.ensemble,
             name=self.name,
             device=str(self.device),
         )
@@ -248,6 +259,7 @@ class RunPolicy:
             fps=env.fps, lookback_s=(self.window.num_frames - 1) / self.window.sample_fps
         )
         self.queue: list[np.ndarray] = []
+        self.chunks: list[tuple[int, np.ndarray]] = []  # ensemble: (plan step, full chunk [H, A])
         self._windows: dict[int, set[int]] = {}  # plan step -> the steps its window reads
         # The sampler's noise is seeded by the rollout seed: a rollout is the same on any worker.
         self.generator = torch.Generator(device=self.device).manual_seed(int(seed))
@@ -274,9 +286,19 @@ class RunPolicy:
 
     def act(self, obs: dict) -> np.ndarray:
         t = self.history.append(obs["images"])
+        if self.ensemble is not None:
+            return self._ensembled(obs, t)
         if not self.queue:
             self.queue = list(self.plan(obs, t))
         return self.queue.pop(0)
+
+    def _ensembled(self, obs: dict, t: int) -> np.ndarray:
+        if t % self.action_steps == 0:
+            self.chunks.append((t, self.plan(obs, t, full=True)))
+        self.chunks = [(t0, c) for t0, c in self.chunks if t - t0 < len(c)]  # oldest first
+        preds = np.stack([c[t - t0] for t0, c in self.chunks])  # [n, A]
+        w = np.exp(-self.ensemble * np.arange(len(preds)))
+        return ((w[:, None] * preds).sum(0) / w.sum()).astype(np.float32)
 
     def batch(self, obs: dict, t: int, timing: dict | None = None) -> dict:
         """The policy input for step t, keyed and shaped as the cache loader's batches (B = 1).
@@ -307,8 +329,9 @@ class RunPolicy:
         return batch
 
     @torch.no_grad()
-    def plan(self, obs: dict, t: int) -> np.ndarray:
-        """float32 [action_steps, A]: the first actions of a freshly sampled chunk, unnormalized.
+    def plan(self, obs: dict, t: int, full: bool = False) -> np.ndarray:
+        """float32 [action_steps, A]: the first actions of a freshly sampled chunk, unnormalized
+        (full: the whole chunk [H, A]).
 
         Sets `last_timing`: wall seconds of the aux encoders, the VLM and the action head
         (state normalization, K Euler steps, unnormalize) and their total "plan_s"."""
@@ -324,4 +347,4 @@ class RunPolicy:
         timing["plan_s"] = end - start
         self.last_timing = timing
         self.plan_s.append(end - start)
-        return np.asarray(actions[: self.action_steps], dtype=np.float32)
+        return np.asarray(actions if full else actions[: self.action_steps], dtype=np.float32)

@@ -59,6 +59,12 @@ def command(
         None, "--action-steps", help="Actions executed per predicted chunk (default 8)."
     ),
     sample_steps: int = typer.Option(4, "--sample-steps", help="Euler steps of the flow-matching sampler."),
+    temporal_ensemble: float = typer.Option(
+        None,
+        "--temporal-ensemble",
+        help="ACT temporal ensembling with weight decay m (ACT: 0.01): each executed action averages "
+        "every overlapping chunk's prediction; plan every step with --action-steps 1.",
+    ),
     videos: int = typer.Option(2, "--videos", help="Record mp4s of the first N rollouts of each task."),
     image_size: str = typer.Option(
         None, "--image-size", help="Camera HxW (default: the training dataset's)."
@@ -97,6 +103,7 @@ def command(
             max_steps=max_steps,
             action_steps=action_steps or DEFAULT_ACTION_STEPS,
             sample_steps=sample_steps,
+            temporal_ensemble=temporal_ensemble,
             videos=videos,
             image_size=_image_size(image_size),
             device=device,
