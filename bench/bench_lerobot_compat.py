@@ -8,8 +8,12 @@ with lerobot's own pins works); prints SKIP and exits 0 when lerobot is absent. 
 LeRobotDataset opens the folder with no Hub access; metadata (version, episodes, frames, fps,
 tasks); the first frame of the first episode and the first and last frame of the last episode
 (the v3.0 drift case of reference §4.1) for every camera; state/action equal the parquet
-rows bit for bit; camera frames match a PyAV decode of the same mp4; a `delta_timestamps`
-query of history frames 0.25 s apart (the window the feature cache uses) resolves.
+rows bit for bit; camera frames match a PyAV decode of the same mp4 (at the episode's
+from_timestamp: the writer packs many episodes per file by default); `meta/stats.json` loads
+with every LeRobot stat (min/max/mean/std/count/q01..q99) for every feature; a
+`delta_timestamps` query of history frames 0.25 s apart (the window the feature cache uses)
+resolves. Write with `--episodes` > 1 (and e.g. a small `video_files_size_in_mb` through the
+writer) to exercise episodes that do not start a file.
 """
 
 from __future__ import annotations
@@ -48,7 +52,6 @@ def main() -> int:
     print(f"camera keys: {meta.camera_keys}")
     print(f"tasks: {list(meta.tasks.index)}")
 
-    data = pq.read_table(sorted(args.root.glob("data/*/*.parquet"))[-1])
     last_ep = ds.num_episodes - 1
     ep_meta = meta.episodes[last_ep]
     start, stop = int(ep_meta["dataset_from_index"]), int(ep_meta["dataset_to_index"])
@@ -58,7 +61,7 @@ def main() -> int:
         ep = int(item["episode_index"])
         fi = int(item["frame_index"])
         file_rows = pq.read_table(args.root / meta.get_data_file_path(ep))
-        row = file_rows.filter(np.asarray(file_rows.column("frame_index")) == fi)
+        row = file_rows.filter(np.asarray(file_rows.column("index")) == idx)  # global index: packed files
         state = np.asarray(row.column("observation.state")[0].as_py(), np.float32)
         action = np.asarray(row.column("action")[0].as_py(), np.float32)
         exact = np.array_equal(item["observation.state"].numpy(), state) and np.array_equal(
@@ -71,13 +74,17 @@ def main() -> int:
             path = args.root / meta.get_video_file_path(ep, key)
             with av.open(str(path)) as container:
                 frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
-            from_ts = float(ep_meta[f"videos/{key}/from_timestamp"]) if ep == last_ep else 0.0
+            from_ts = float(meta.episodes[ep][f"videos/{key}/from_timestamp"])
             ref = frames[fi + round(from_ts * ds.fps)].astype(np.float32) / 255.0
             diff = float(np.abs(img.permute(1, 2, 0).numpy() - ref).mean())
             line += f"\n    {key}: shape {tuple(img.shape)} mean|lerobot - pyav| = {diff:.5f}"
             failures += diff > 0.01
         print(line)
-    del data
+
+    want = {"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"}
+    missing = {k: sorted(want - set(v)) for k, v in meta.stats.items() if want - set(v)}
+    print(f"stats.json: {len(meta.stats)} features, missing stats: {missing or 'none'}")
+    failures += bool(missing)
 
     # LeRobot requires delta_timestamps on the 1/fps grid; 0.25 s at 50 fps is 12.5 frames, so use
     # the frames data.windows picks for 4 fps (ties to the later frame): -0.74, -0.5, -0.24, 0.

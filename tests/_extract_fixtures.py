@@ -11,8 +11,11 @@ from pvi_pipeline.data.synthetic import random_episode
 from pvi_pipeline.schemas.keys import VIEWS
 
 
-def make_dataset(root: Path, episodes: int = 3, length: int = 8, seed: int = 0, task: str = "task a") -> Path:
-    with LeRobotWriter(root, DatasetSchema(fps=50, views=list(VIEWS), image_size=(32, 48))) as w:
+def make_dataset(
+    root: Path, episodes: int = 3, length: int = 8, seed: int = 0, task: str = "task a", packed: bool = True
+) -> Path:
+    schema = DatasetSchema(fps=50, views=list(VIEWS), image_size=(32, 48), packed=packed)
+    with LeRobotWriter(root, schema) as w:
         for e in range(episodes):
             frames, state, action = random_episode(length + e, VIEWS, (32, 48), seed=seed * 100 + e)
             w.add_episode(frames, state, action, task=task, seed=e)

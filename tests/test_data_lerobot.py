@@ -1,4 +1,9 @@
-"""LeRobot v3.0 writer + v3.0/v2.1 reader: round trip, resume, identity, validation errors."""
+"""LeRobot v3.0 writer + v3.0/v2.1 reader: round trip, resume, identity, validation errors.
+
+The writer's default layout packs episodes into shared files (tests/test_data_packed.py covers
+rollover and crash recovery); the reader-error tests use the one-file-per-episode layout
+(`packed=False`) so that damaging one file damages one episode.
+"""
 
 import json
 import shutil
@@ -11,7 +16,7 @@ import pytest
 from pvi_pipeline.data import video
 from pvi_pipeline.data.lerobot import DatasetError, LeRobotWriter, iter_episodes, load_episode, open_dataset
 from pvi_pipeline.data.lerobot_format import tasks_table, vector_array
-from pvi_pipeline.data.stats import compute_stats
+from pvi_pipeline.data.stats import aggregate_stats, compute_stats
 from pvi_pipeline.data.synthetic import random_episode, smooth_frames
 from pvi_pipeline.data.video import write_video
 from pvi_pipeline.errors import UserError
@@ -22,9 +27,9 @@ FPS = 50
 MEAN_ABS_TOL = 6.0  # libx264 crf 18 yuv420p at 32x48, see test_data_video.py
 
 
-def _write(root, lengths=(20, 23, 17), tasks=("pick", "place", "pick")):
+def _write(root, lengths=(20, 23, 17), tasks=("pick", "place", "pick"), **layout):
     written = []
-    with LeRobotWriter(root, fps=FPS, views=VIEWS, image_size=SIZE) as w:
+    with LeRobotWriter(root, fps=FPS, views=VIEWS, image_size=SIZE, **layout) as w:
         for e, (n, task) in enumerate(zip(lengths, tasks, strict=True)):
             frames, state, action = random_episode(n, VIEWS, SIZE, seed=e)
             w.add_episode(frames, state, action, task=task, seed=1000 + e)
@@ -38,14 +43,21 @@ def dataset(tmp_path_factory):
     return root, _write(root)
 
 
+@pytest.fixture(scope="module")
+def per_episode(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ds") / "per_episode"
+    return root, _write(root, packed=False)
+
+
 def _copy(dataset, tmp_path):
     root = tmp_path / "copy"
     shutil.copytree(dataset[0], root)
     return root
 
 
-def test_round_trip(dataset):
-    root, written = dataset
+@pytest.mark.parametrize("layout", ["dataset", "per_episode"])
+def test_round_trip(layout, request):
+    root, written = request.getfixturevalue(layout)
     info = open_dataset(root)
     assert info.version == "v3.0" and info.fps == FPS
     assert info.episodes == [0, 1, 2] and info.views == VIEWS
@@ -69,26 +81,53 @@ def test_metadata_files(dataset):
     assert info["total_episodes"] == 3 and info["total_frames"] == 60 and info["total_tasks"] == 2
     assert info["features"]["observation.images.cam_high"]["info"]["video.codec"] == "h264"
     assert info["features"]["observation.images.cam_high"]["shape"] == [*SIZE, 3]
+    sizes = info["chunks_size"], info["data_files_size_in_mb"], info["video_files_size_in_mb"]
+    assert sizes == (1000, 100, 200)  # LeRobot's defaults
     eps = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
     assert [e["dataset_from_index"] for e in eps] == [0, 20, 43]
     assert [e["dataset_to_index"] for e in eps] == [20, 43, 60]
-    assert eps[1]["videos/observation.images.cam_high/to_timestamp"] == 23 / FPS
-    rows = pq.read_table(root / "data/chunk-000/file-001.parquet")
-    assert rows.column("index").to_pylist() == list(range(20, 43))
+    # packed: all three episodes in data file 0 and in video file 0 of each camera, back to back
+    assert [(e["data/chunk_index"], e["data/file_index"]) for e in eps] == [(0, 0)] * 3
+    assert eps[1]["videos/observation.images.cam_high/from_timestamp"] == 20 / FPS
+    assert eps[1]["videos/observation.images.cam_high/to_timestamp"] == 43 / FPS
+    assert sorted(p.name for p in root.glob("data/*/*")) == ["file-000.parquet"]
+    rows = pq.read_table(root / "data/chunk-000/file-000.parquet")
+    assert rows.column("index").to_pylist() == list(range(60))
+    assert rows.column("episode_index").to_pylist() == [0] * 20 + [1] * 23 + [2] * 17
+    assert pq.ParquetFile(root / "data/chunk-000/file-000.parquet").num_row_groups == 3  # one per episode
     assert pa.types.is_fixed_size_list(rows.schema.field("observation.state").type)
     stats = json.loads((root / "meta/stats.json").read_text())
     all_state = np.concatenate([w[1] for w in written])
     np.testing.assert_allclose(
         stats["observation.state"]["mean"], compute_stats(all_state)["mean"], rtol=1e-6
     )
+    assert stats["observation.state"]["min"] == compute_stats(all_state)["min"]
     assert np.asarray(stats["observation.images.cam_high"]["mean"]).shape == (3, 1, 1)
+    assert np.asarray(stats["observation.images.cam_high"]["q50"]).shape == (3, 1, 1)
+    assert stats["index"]["max"] == [59.0] and stats["episode_index"]["count"] == [60]
+    keys = {"min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99"}
+    assert all(set(v) == keys for v in stats.values())
     pd = pytest.importorskip("pandas")
     tasks = pd.read_parquet(root / "meta/tasks.parquet")  # how LeRobot reads it: index = task string
     assert list(tasks.index) == ["pick", "place"] and tasks.loc["place", "task_index"] == 1
 
 
-def test_each_frame_decoded_once_per_episode(dataset):
-    root, written = dataset
+def test_per_episode_layout_option(per_episode):
+    root, _ = per_episode
+    eps = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
+    assert [(e["data/chunk_index"], e["data/file_index"]) for e in eps] == [(0, 0), (0, 1), (0, 2)]
+    key = "observation.images.cam_high"
+    assert [e[f"videos/{key}/file_index"] for e in eps] == [0, 1, 2]
+    assert [e[f"videos/{key}/from_timestamp"] for e in eps] == [0.0] * 3
+    assert eps[1][f"videos/{key}/to_timestamp"] == 23 / FPS
+    rows = pq.read_table(root / "data/chunk-000/file-001.parquet")
+    assert rows.column("index").to_pylist() == list(range(20, 43))
+    assert json.loads((root / "meta/pvi_writer.json").read_text())["packed"] is False
+
+
+@pytest.mark.parametrize("layout", ["dataset", "per_episode"])
+def test_each_frame_decoded_once_per_episode(layout, request):
+    root, written = request.getfixturevalue(layout)
     info = open_dataset(root)
     video.DECODE_COUNTS.clear()
     ep = load_episode(info, 1)
@@ -195,7 +234,11 @@ def test_environment_state_round_trip_features_and_stats(dataset, tmp_path):
         "dtype": "float32", "shape": [3], "names": ENV_NAMES, "fps": FPS
     }  # fmt: skip
     stats = json.loads((root / "meta/stats.json").read_text())["observation.environment_state"]
-    assert stats == compute_stats(np.concatenate(written))
+    # LeRobot's aggregate of the per-episode stats: min/max exact over all frames
+    assert stats == aggregate_stats([compute_stats(e) for e in written])
+    exact = compute_stats(np.concatenate(written))
+    assert stats["min"] == exact["min"] and stats["max"] == exact["max"]
+    np.testing.assert_allclose(stats["mean"], exact["mean"], rtol=1e-12)
     eps = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet")
     assert eps.column("stats/observation.environment_state/max").to_pylist()[1] == written[1].max(0).tolist()
     opened = open_dataset(root)
@@ -252,8 +295,8 @@ def _expect(root, episode, field, file):
     return e
 
 
-def test_error_truncated_mp4(dataset, tmp_path):
-    root = _copy(dataset, tmp_path)
+def test_error_truncated_mp4(per_episode, tmp_path):
+    root = _copy(per_episode, tmp_path)
     path = root / "videos/observation.images.cam_left_wrist/chunk-000/file-001.mp4"
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
@@ -261,34 +304,34 @@ def test_error_truncated_mp4(dataset, tmp_path):
     load_episode(root, 0)  # the other episodes still load
 
 
-def test_error_missing_video(dataset, tmp_path):
-    root = _copy(dataset, tmp_path)
+def test_error_missing_video(per_episode, tmp_path):
+    root = _copy(per_episode, tmp_path)
     path = root / "videos/observation.images.cam_high/chunk-000/file-002.mp4"
     path.unlink()
     assert "not found" in str(_expect(root, 2, "observation.images.cam_high", path))
 
 
-def test_error_missing_column(dataset, tmp_path):
-    root = _copy(dataset, tmp_path)
+def test_error_missing_column(per_episode, tmp_path):
+    root = _copy(per_episode, tmp_path)
     path = _rewrite_data(root, 0, lambda t: t.drop_columns(["action"]))
     assert "missing" in str(_expect(root, 0, "action", path))
 
 
-def test_error_rows_vs_metadata_length(dataset, tmp_path):
-    root = _copy(dataset, tmp_path)
+def test_error_rows_vs_metadata_length(per_episode, tmp_path):
+    root = _copy(per_episode, tmp_path)
     path = _rewrite_data(root, 1, lambda t: t.slice(0, t.num_rows - 2))
     _expect(root, 1, "length", path)
 
 
-def test_error_video_frames_vs_rows(dataset, tmp_path):
-    root = _copy(dataset, tmp_path)
+def test_error_video_frames_vs_rows(per_episode, tmp_path):
+    root = _copy(per_episode, tmp_path)
     path = root / "videos/observation.images.cam_high/chunk-000/file-000.mp4"
     write_video(path, smooth_frames(15, *SIZE), FPS)  # episode 0 has 20 rows
     assert "15 video frames but 20" in str(_expect(root, 0, "observation.images.cam_high", path))
 
 
-def test_error_nan_state(dataset, tmp_path):
-    root = _copy(dataset, tmp_path)
+def test_error_nan_state(per_episode, tmp_path):
+    root = _copy(per_episode, tmp_path)
 
     def poison(t):
         state = np.stack(t.column("observation.state").to_pylist()).astype(np.float32)
@@ -301,8 +344,8 @@ def test_error_nan_state(dataset, tmp_path):
     assert "frame 4" in str(_expect(root, 2, "observation.state", path))
 
 
-def test_error_non_monotonic_timestamps(dataset, tmp_path):
-    root = _copy(dataset, tmp_path)
+def test_error_non_monotonic_timestamps(per_episode, tmp_path):
+    root = _copy(per_episode, tmp_path)
 
     def swap(t):
         ts = t.column("timestamp").to_numpy().copy()

@@ -157,7 +157,9 @@ def test_start_of_run_summary_names_seeds_floor_and_work(tmp_path):
     from pvi_pipeline.evaluation.summary import eval_summary
     from pvi_pipeline.sim.floors import chance_floor, format_floor
 
-    cfg = EvalConfig(out=str(tmp_path / "ev"), tasks=["press_button", "cued_pick"], policy="jitter", episodes=5, seed=7)
+    cfg = EvalConfig(
+        out=str(tmp_path / "ev"), tasks=["press_button", "cued_pick"], policy="jitter", episodes=5, seed=7
+    )
     text = eval_summary(cfg, resolve(cfg), to_run=3, already_done=7)
     assert f"seeds {EVAL_SEED_BASE + 7}..{EVAL_SEED_BASE + 11}" in text
     for task in cfg.tasks:

@@ -204,7 +204,7 @@ def test_temporal_ensemble_averages_the_overlapping_chunks_oldest_first(runs):
     env = make_env(helpers.TASK, image_size=helpers.IMAGE_SIZE, render=True)
     obs = env.reset(EVAL_SEED_BASE + 3)
     policy.reset(env, get_task(helpers.TASK), EVAL_SEED_BASE + 3)
-    for t in range(6):
+    for _ in range(6):
         action = policy.act(obs)
         obs = env.step(action)
     env.close()

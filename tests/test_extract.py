@@ -185,7 +185,8 @@ def test_corrupt_episode_fails_alone(tmp_path):
 
     from pvi_pipeline.stages.extract import command
 
-    ds = make_dataset(tmp_path / "ds", episodes=3, length=8, seed=5)
+    # One file per episode, so that damaging a file damages one episode only.
+    ds = make_dataset(tmp_path / "ds", episodes=3, length=8, seed=5, packed=False)
     video = sorted((ds / "videos").rglob("*.mp4"))
     bad = [v for v in video if "file-001" in v.name][0]  # episode 1, one camera
     bad.write_bytes(bad.read_bytes()[:200])
@@ -387,7 +388,7 @@ def test_one_bad_episode_fails_alone(tmp_path, case, capsys):
     from pvi_pipeline.data.stats import compute_stats
 
     edit, field, reason = BAD_EPISODES[case]
-    ds = make_dataset(tmp_path / "ds", episodes=3, length=8)
+    ds = make_dataset(tmp_path / "ds", episodes=3, length=8, packed=False)  # a file per episode to damage
     bad_file = _rewrite_episode_rows(ds, 1, edit)
     out = tmp_path / "c.zarr"
     text, failed = run(_job([ds], out), progress=False)

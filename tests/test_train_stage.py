@@ -1,12 +1,13 @@
 """`train` on a real cache extracted from a small LeRobot dataset: a run that loads back, kill +
-exact resume, pre-emption, a finished run re-invoked, data parallel (slow), learning (slow), and
-the clear errors."""
+exact resume, pre-emption, a finished run re-invoked, data parallel and its exact resume (slow),
+learning (slow), and the clear errors."""
 
 from __future__ import annotations
 
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -329,6 +330,45 @@ def test_two_process_data_parallel_matches_one_process(demo_cache, tmp_path):
         torch.testing.assert_close(b[k], a[k], rtol=1e-4, atol=1e-5)
 
 
+_DDP_WORKER = """
+import json, sys
+from pvi_pipeline.schemas.run import TrainConfig
+from pvi_pipeline.training.session import train
+spec = json.loads(sys.argv[1])
+train(TrainConfig(**spec["cfg"]), stop_after=spec["stop_after"], resume=spec["resume"], progress=False)
+"""
+
+
+@pytest.mark.slow  # 85-110 s on 2 busy cores: three torchrun launches
+def test_two_process_resume_equals_uninterrupted_two_process_run(demo_cache, tmp_path):
+    """DDP on 2 gloo ranks: a run stopped after step 5 whose newest checkpoint is then lost (as
+    if killed between checkpoints 3 and 6), resumed from step 3, ends bit for bit where an
+    uninterrupted 2-rank run ends (per-rank loader, RNG and dropout state; DDP wraps after the
+    restore)."""
+    worker = tmp_path / "ddp_worker.py"
+    worker.write_text(_DDP_WORKER)
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
+
+    def torchrun_train(out: Path, stop_after: int | None = None, resume: bool = False) -> None:
+        cfg = dict(caches=[str(demo_cache)], method="base", out=str(out), steps=8, batch_size=8,
+                   lr=2e-3, checkpoint_every=3, log_every=1, seed=3, torch_threads=1)  # fmt: skip
+        spec = json.dumps({"cfg": cfg, "stop_after": stop_after, "resume": resume})
+        done = subprocess.run(torchrun + [str(worker), spec], capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr[-3000:]
+
+    ref, cut = tmp_path / "ref", tmp_path / "cut"
+    torchrun_train(ref)
+    torchrun_train(cut, stop_after=5)
+    shutil.rmtree(cut / "checkpoints" / "000005")  # lost: the resume starts from step 3
+    assert [r["step"] for r in read_metrics(cut)] == list(range(1, 6))
+    torchrun_train(cut, resume=True)
+
+    assert [r["step"] for r in read_metrics(cut)] == list(range(1, 9))
+    assert [r["loss"] for r in read_metrics(cut)] == [r["loss"] for r in read_metrics(ref)]
+    a, b = _weights(ref), _weights(cut)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
 @pytest.mark.slow
 def test_base_run_drives_loss_down(demo_cache, tmp_path):
     res = train(
@@ -393,3 +433,35 @@ def test_resume_with_another_thread_count_is_refused(demo_cache, tmp_path):
         train(
             _cfg(demo_cache, out, steps=3, checkpoint_every=1, torch_threads=2), resume=True, progress=False
         )
+
+
+def test_log_tensorboard_writes_the_metrics_scalars_and_a_summary_first(demo_cache, tmp_path, capsys):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = tmp_path / "tb_run"
+    res = train(_cfg(demo_cache, out, log="tensorboard", steps=4, log_every=2), progress=True)
+    printed = capsys.readouterr().out
+    from pvi_pipeline.training.summary import _count
+
+    trainable = sum(v.numel() for v in _weights(out).values())  # a base run saves its trainable set
+    assert f"train base (tiny preset) -> {out}" in printed and "samples from" in printed
+    assert f"params    {_count(trainable)} trainable of" in printed
+    assert "4 steps x batch 4" in printed and "metrics.jsonl + tb/" in printed
+    assert res.step == 4
+    events = EventAccumulator(str(out / "tb")).Reload()
+    rows = read_metrics(out)
+    loss = events.Scalars("train/loss")
+    assert [e.step for e in loss] == [r["step"] for r in rows] == [2, 4]
+    np.testing.assert_allclose([e.value for e in loss], [r["loss"] for r in rows], rtol=1e-6)
+    assert {"train/lr", "train/grad_norm"} <= set(events.Tags()["scalars"])
+    # without the flag: metrics.jsonl only
+    train(_cfg(demo_cache, tmp_path / "plain", steps=2), progress=False)
+    assert not (tmp_path / "plain" / "tb").exists()
+
+
+def test_log_tensorboard_without_the_package_says_how_to_install_it(monkeypatch):
+    from pvi_pipeline.training.metrics import check_tensorboard
+
+    monkeypatch.setitem(sys.modules, "tensorboard", None)  # import tensorboard -> ImportError
+    with pytest.raises(UserError, match=r"pvi-pipeline\[tensorboard\]"):
+        check_tensorboard()

@@ -57,9 +57,22 @@ class DatasetError(UserError, ValueError):
         return (type(self), (self.file, self.episode, self.field, self.reason))
 
 
-def chunk_file(position: int) -> tuple[int, int]:
+# LeRobot's defaults for the v3.0 rollover thresholds (utils.py DEFAULT_*_FILE_SIZE_IN_MB).
+DATA_FILES_SIZE_IN_MB = 100
+VIDEO_FILES_SIZE_IN_MB = 200
+BYTES_PER_MB = 1024**2  # LeRobot's get_file_size_in_mb divides by 1024**2
+
+
+def chunk_file(position: int, chunks_size: int = CHUNKS_SIZE) -> tuple[int, int]:
     """(chunk_index, file_index) of the `position`-th file of a stream (v3.0 rollover rule)."""
-    return position // CHUNKS_SIZE, position % CHUNKS_SIZE
+    return position // chunks_size, position % chunks_size
+
+
+def next_chunk_file(chunk_index: int, file_index: int, chunks_size: int = CHUNKS_SIZE) -> tuple[int, int]:
+    """The file after (chunk_index, file_index) (LeRobot `update_chunk_file_indices`)."""
+    if file_index >= chunks_size - 1:
+        return chunk_index + 1, 0
+    return chunk_index, file_index + 1
 
 
 def write_parquet_atomic(path: Path, table: pa.Table) -> None:

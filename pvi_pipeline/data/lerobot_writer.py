@@ -1,28 +1,41 @@
 """Write LeRobot v3.0 datasets one episode at a time, resumable after an interruption.
 
-Layout choice: v3.0 allows many files per chunk and locates every episode only through
-`meta/episodes/*.parquet` (chunk/file indices, row range, per-camera video time range). This
-writer gives each episode its own data file and its own mp4 per camera (`file-<ep % 1000>` in
-`chunk-<ep // 1000>`), with `from_timestamp = 0`. That keeps each episode an atomic unit:
+Layout (the one LeRobot v3.0 writes, reference `lerobot_format.md` §2.2): episodes are packed
+in order into `data/chunk-XXX/file-YYY.parquet` (one row group per episode, a global `index`
+column) and, per camera, into `videos/<key>/chunk-XXX/file-YYY.mp4` (stream copy, no re-encode;
+episode e of a file starts at `from_timestamp = frames before it / fps`). A stream moves to its
+next file when the current one would reach `data_files_size_in_mb` / `video_files_size_in_mb`
+(LeRobot's rules; `chunks_size` files per chunk folder); data and each camera roll over
+independently. Every episode is located only through `meta/episodes/*.parquet`. `packed=False`
+keeps the older one-file-per-episode layout (`file-<ep % 1000>`, `from_timestamp = 0`).
 
-1. the mp4s and the parquet are written under temporary names and renamed into place;
-2. a commit record `meta/pvi_commits/episode_<ep>.json` is written last (temp + rename);
-3. `finalize()` rebuilds `meta/info.json`, `meta/tasks.parquet`, `meta/episodes/...parquet`,
-   `meta/stats.json` and `meta/pvi_seeds.json` from the commit records only.
+Atomicity: files are only ever replaced whole. Appending an episode writes the new version of
+each touched file (old episodes + the new one) under a temporary name and renames it into
+place; the commit record `meta/pvi_commits/episode_<ep>.json` is written last (temp + rename)
+and says, per stream, which file holds the episode, where, and the file's size and frame count
+once it is in. A crash in between leaves files holding an uncommitted episode: on open (and
+after a failed `add_episode`, and in `finalize`) every file is checked against the last commit
+record that names it; a file no record names is deleted, one of another size is cut back to its
+committed episodes (row groups / packets copied again, so it is byte-for-byte what it was), and
+temp files are swept. An episode is therefore never half-visible or duplicated, and a resumed
+run continues at the next episode index with the result of an uninterrupted run. `finalize()`
+(also on context exit after an exception) rebuilds `meta/info.json`, `meta/tasks.parquet`,
+`meta/episodes/...parquet`, `meta/stats.json` and `meta/pvi_seeds.json` from the commit records
+only. A lock file (`meta/pvi_writer.lock`, flock) keeps a second process from writing the same
+folder; it is removed on close.
 
-A run killed mid-episode leaves at most stray files without a commit record; the writer deletes
-them when it opens and when it finalizes (LeRobot globs every file under data/ and videos/), and
-reopening it (same root, same schema) continues at the next episode index, so no episode is ever
-duplicated or half-visible. `finalize()` runs on context exit even after an exception, so an
-interrupted dataset is still loadable with the episodes it has. A lock file
-(`meta/pvi_writer.lock`, flock) keeps a second process from writing the same folder.
+Stats are LeRobot's (`pvi_pipeline.data.stats`): per episode for every feature (vectors,
+cameras per channel [3, 1, 1], and the index columns timestamp, frame_index, episode_index,
+index, task_index), aggregated into `meta/stats.json` by LeRobot's `aggregate_stats` rules.
 
-The real lerobot 0.4.4 `LeRobotDataset(repo_id, root=...)` loads this layout
-(bench/bench_lerobot_compat.py): state/action bit-exact, frames equal to a PyAV decode.
+The real lerobot 0.4.4 `LeRobotDataset(repo_id, root=...)` loaded the one-file-per-episode
+layout (bench/bench_lerobot_compat.py: state/action bit-exact, frames equal to a PyAV decode);
+the packed layout is the one lerobot itself writes, but that bench has not been rerun on it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from dataclasses import dataclass, field
@@ -32,19 +45,33 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from pvi_pipeline.atomic import replacing, write_json_atomic
+from pvi_pipeline.atomic import replacing, temp_path, write_json_atomic
 from pvi_pipeline.data import lerobot_format as fmt
 from pvi_pipeline.data.lerobot_format import DatasetError
-from pvi_pipeline.data.stats import compute_stats, image_stats, merge_image_stats
-from pvi_pipeline.data.video import VideoSpec, write_video
+from pvi_pipeline.data.stats import aggregate_stats, column_stats, compute_stats, image_stats
+from pvi_pipeline.data.video import VideoError, VideoSpec, concat_videos, write_video
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas.keys import ACTION, OBS_ENV_STATE, OBS_STATE, image_key
+
+# Storage-layout fields of DatasetSchema and their defaults (saved only when not the default, so
+# datasets from before they existed keep resuming).
+_LAYOUT_DEFAULTS = {
+    "packed": True,
+    "data_files_size_in_mb": fmt.DATA_FILES_SIZE_IN_MB,
+    "video_files_size_in_mb": fmt.VIDEO_FILES_SIZE_IN_MB,
+    "chunks_size": fmt.CHUNKS_SIZE,
+}
 
 
 @dataclass
 class DatasetSchema:
     """What every episode of one dataset shares. Saved as `meta/pvi_writer.json`; resuming with a
-    different schema is refused."""
+    different schema is refused.
+
+    The last four fields are the storage layout: `packed` (many episodes per file, LeRobot v3.0's
+    own layout; False = one data file and one mp4 per camera per episode), the size bounds at
+    which a data / video file is closed and the next one started (MB of 1024**2 bytes; LeRobot's
+    defaults), and `chunks_size`, files per `chunk-XXX` folder."""
 
     fps: int
     views: list[str]
@@ -58,6 +85,10 @@ class DatasetSchema:
     # `observation.environment_state` (object poses, low-dim mode): one name per dimension;
     # empty = the dataset has no such feature.
     env_state_names: list[str] = field(default_factory=list)
+    packed: bool = True
+    data_files_size_in_mb: float = fmt.DATA_FILES_SIZE_IN_MB
+    video_files_size_in_mb: float = fmt.VIDEO_FILES_SIZE_IN_MB
+    chunks_size: int = fmt.CHUNKS_SIZE
 
     @property
     def env_state_dim(self) -> int:
@@ -69,10 +100,11 @@ class DatasetSchema:
         return {OBS_STATE: self.state_dim} | env | {ACTION: self.action_dim}
 
     def to_dict(self) -> dict:
-        # env_state_names only when present: a schema saved before the feature existed still
-        # equals its reloaded self, so those datasets resume.
+        # env_state_names only when present and layout fields only when not the default: a
+        # schema saved before they existed still equals its reloaded self, so those datasets resume.
         env = {"env_state_names": list(self.env_state_names)} if self.env_state_names else {}
-        return {
+        layout = {k: getattr(self, k) for k, v in _LAYOUT_DEFAULTS.items() if getattr(self, k) != v}
+        d = {
             "fps": self.fps,
             "views": list(self.views),
             "image_size": list(self.image_size),
@@ -82,7 +114,8 @@ class DatasetSchema:
             "action_names": self.action_names,
             "robot_type": self.robot_type,
             "video": self.video.to_dict(),
-        } | env
+        }
+        return d | env | layout
 
     @classmethod
     def from_dict(cls, d: dict) -> DatasetSchema:
@@ -93,12 +126,26 @@ class DatasetSchema:
         return cls(**d)
 
 
+def _mb(n_bytes: float) -> float:
+    return n_bytes / fmt.BYTES_PER_MB
+
+
+def _nested_float_type(value) -> pa.DataType:
+    """list<double> nested as deep as `value` (a stat: [D], [1] or [3, 1, 1])."""
+    t: pa.DataType = pa.float64()
+    for _ in range(np.ndim(value)):
+        t = pa.list_(t)
+    return t
+
+
 class LeRobotWriter:
     """Append episodes to a v3.0 dataset at `root`.
 
     >>> with LeRobotWriter(root, DatasetSchema(fps=50, views=["cam_high"], image_size=(240, 320))) as w:
     ...     w.add_episode({"cam_high": frames}, state, action, task="pick the cube", seed=7)
 
+    Schema fields may also be given as keywords, alone or to override `schema`'s:
+    `LeRobotWriter(root, fps=50, views=[...], image_size=(H, W), video_files_size_in_mb=50)`.
     Reopening an existing root continues it (`resume=True`, the default); `resume=False` refuses
     a root that already holds committed episodes.
     """
@@ -107,22 +154,30 @@ class LeRobotWriter:
         self, root: str | Path, schema: DatasetSchema | None = None, resume: bool = True, **schema_kwargs
     ):
         self.root = Path(root)
-        # Either a DatasetSchema or its fields as keywords: LeRobotWriter(root, fps=50, views=[...], image_size=(H, W)).
-        schema = schema or DatasetSchema(**schema_kwargs)
+        if schema is None:
+            schema = DatasetSchema(**schema_kwargs)
+        elif schema_kwargs:
+            schema = dataclasses.replace(schema, **schema_kwargs)
         self.schema = schema
         if int(schema.fps) != schema.fps or schema.fps <= 0:
             raise UserError(f"{self.root}: LeRobot needs a positive integer fps, got {schema.fps}")
         h, w = schema.image_size
         if h % 2 or w % 2:
             raise UserError(f"{self.root}: image size must be even for yuv420p video, got {h}x{w}")
+        if schema.chunks_size < 1 or schema.data_files_size_in_mb <= 0 or schema.video_files_size_in_mb <= 0:
+            raise UserError(
+                f"{self.root}: chunks_size and the file size bounds must be positive, got "
+                f"{schema.chunks_size}, {schema.data_files_size_in_mb}, {schema.video_files_size_in_mb}"
+            )
         self._lock = self._acquire_lock()
         try:
             self._records = self._load_commits()
             self._check_can_continue(resume)
+            self._recover()
         except BaseException:
+            self._lock_path.unlink(missing_ok=True)
             self._lock.close()
             raise
-        self._remove_uncommitted()
         write_json_atomic(self.root / fmt.WRITER_FILE, schema.to_dict())
 
     def _check_can_continue(self, resume: bool) -> None:
@@ -170,21 +225,6 @@ class LeRobotWriter:
     def _lock_path(self) -> Path:
         return self.root / fmt.WRITER_FILE.replace(".json", ".lock")
 
-    def _remove_uncommitted(self) -> None:
-        """Delete files of episodes without a commit record (left by a killed run) and temp files,
-        so that LeRobot, which globs data/*/*.parquet, never sees rows missing from the metadata."""
-        n = len(self._records)
-        for pattern in ("data/*/*", "videos/*/*/*"):
-            for path in self.root.glob(pattern):
-                if path.name.startswith(".") and path.name.endswith(".tmp"):
-                    path.unlink()
-                    continue
-                chunk, name = path.parent.name, path.stem
-                if chunk.startswith("chunk-") and name.startswith("file-"):
-                    position = int(chunk[6:]) * fmt.CHUNKS_SIZE + int(name[5:])
-                    if position >= n:
-                        path.unlink()
-
     def _load_commits(self) -> list[dict]:
         commits = sorted((self.root / fmt.COMMITS_DIR).glob("episode_*.json"))
         records = [json.loads(p.read_text()) for p in commits]
@@ -214,6 +254,137 @@ class LeRobotWriter:
             if rec["task"] not in tasks:
                 tasks.append(rec["task"])
         return tasks
+
+    # ---------------------------------------------------------------- files and streams
+    def _data_path(self, entry: dict) -> Path:
+        return self.root / fmt.DATA_PATH_V30.format(
+            chunk_index=entry["chunk_index"], file_index=entry["file_index"]
+        )
+
+    def _video_path(self, key: str, entry: dict) -> Path:
+        return self.root / fmt.VIDEO_PATH_V30.format(
+            video_key=key, chunk_index=entry["chunk_index"], file_index=entry["file_index"]
+        )
+
+    @staticmethod
+    def _entry(rec: dict, key: str | None) -> dict:
+        """A commit record's entry for one stream: the data file (key None) or a camera's video."""
+        return rec["data"] if key is None else rec["videos"][key]
+
+    def _file_records(self, key: str | None, entry: dict) -> list[dict]:
+        """The committed episodes whose stream `key` lies in the file `entry` names, in order."""
+        where = (entry["chunk_index"], entry["file_index"])
+        return [
+            r
+            for r in self._records
+            if (self._entry(r, key)["chunk_index"], self._entry(r, key)["file_index"]) == where
+        ]
+
+    def _target(self, key: str | None, add_bytes: float) -> tuple[int, int, dict | None]:
+        """(chunk, file, tail) for the next episode of a stream: tail is the last committed
+        entry when the episode is appended to its file, None when it starts a new file.
+
+        LeRobot's rollover rules: a data file is closed when its size plus its average bytes per
+        row times the new rows would reach `data_files_size_in_mb`; a video file when its size
+        plus the new episode's encoded size would reach `video_files_size_in_mb`. Files of
+        records without a size (older writers) are never appended to."""
+        s = self.schema
+        tail = self._entry(self._records[-1], key) if self._records else None
+        if tail is None:
+            return 0, 0, None
+        limit = s.data_files_size_in_mb if key is None else s.video_files_size_in_mb
+        if s.packed and "file_bytes" in tail and _mb(tail["file_bytes"] + add_bytes) < limit:
+            return tail["chunk_index"], tail["file_index"], tail
+        return (*fmt.next_chunk_file(tail["chunk_index"], tail["file_index"], s.chunks_size), None)
+
+    def _data_schema(self) -> pa.Schema:
+        vectors = [pa.field(k, pa.list_(pa.float32(), d)) for k, d in self.schema.vector_features().items()]
+        index = [pa.field("timestamp", pa.float32())]
+        index += [pa.field(k, pa.int64()) for k in ("frame_index", "episode_index", "index", "task_index")]
+        return pa.schema(vectors + index)
+
+    def _committed_rows(self, path: Path, recs: list[dict]) -> list[pa.Table]:
+        """The rows of the committed episodes `recs` that data file `path` holds (its first rows),
+        one table per episode."""
+        schema = self._data_schema()
+        want = sum(r["length"] for r in recs)
+        try:
+            table = pq.read_table(path, columns=schema.names).cast(schema)
+        except (pa.ArrowException, OSError, KeyError) as err:
+            raise DatasetError(
+                path, recs[-1]["episode_index"], "data", f"cannot read parquet ({err})"
+            ) from err
+        if table.num_rows < want:
+            raise DatasetError(
+                path,
+                recs[-1]["episode_index"],
+                "data",
+                f"{table.num_rows} rows, its committed episodes have {want}",
+            )
+        out, offset = [], 0
+        for r in recs:
+            part = table.slice(offset, r["length"])
+            eps = part.column("episode_index").to_numpy()
+            if not (eps == r["episode_index"]).all():
+                raise DatasetError(
+                    path, r["episode_index"], "episode_index", "rows are not the committed episode's"
+                )
+            out.append(part)
+            offset += r["length"]
+        return out
+
+    def _write_data_file(self, path: Path, tables: list[pa.Table]) -> None:
+        """Write a data parquet atomically, one row group per episode (so a reader's
+        `episode_index` filter skips the other episodes by row-group statistics)."""
+        schema = self._data_schema()
+        with replacing(path) as tmp:
+            with pq.ParquetWriter(tmp, schema, compression="snappy", use_dictionary=True) as writer:
+                for t in tables:
+                    writer.write_table(t.cast(schema).combine_chunks(), row_group_size=max(1, t.num_rows))
+
+    def _recover(self) -> None:
+        """Bring every file under data/ and videos/ back to what the commit records say.
+
+        Temp files are deleted; a data or video file that no commit record names (an uncommitted
+        episode's new file, or a stray file) is deleted; a file whose size differs from the one
+        its last commit record saw holds an uncommitted episode and is cut back to the committed
+        episodes (rewritten whole under a temp name and renamed). LeRobot globs
+        data/*/*.parquet, so no row may exist that the metadata does not list."""
+        expected: dict[Path, tuple[str | None, dict]] = {}
+        for rec in self._records:  # later records overwrite: each file's last committed state
+            expected[self._data_path(rec["data"])] = (None, rec["data"])
+            for key, entry in rec["videos"].items():
+                expected[self._video_path(key, entry)] = (key, entry)
+        for base in (self.root / "data", self.root / "videos"):
+            if not base.is_dir():
+                continue
+            for path in sorted(base.rglob("*")):
+                if not path.is_file():
+                    continue
+                if path.name.startswith(".") and ".tmp" in path.name:
+                    path.unlink()
+                elif path not in expected:
+                    if path.parent.name.startswith("chunk-") and path.name.startswith("file-"):
+                        path.unlink()
+                else:
+                    key, entry = expected[path]
+                    size = entry.get("file_bytes")
+                    if size is not None and path.stat().st_size != size:
+                        self._truncate(path, key, entry)
+            for folder in sorted(base.rglob("chunk-*"), reverse=True):
+                if folder.is_dir() and not any(folder.iterdir()):
+                    folder.rmdir()
+
+    def _truncate(self, path: Path, key: str | None, entry: dict) -> None:
+        recs = self._file_records(key, entry)
+        if key is None:
+            self._write_data_file(path, self._committed_rows(path, recs))
+            return
+        try:
+            with replacing(path) as tmp:
+                concat_videos(tmp, [(path, int(entry["to_frame"]))], self.schema.fps)
+        except VideoError as err:
+            raise DatasetError(path, recs[-1]["episode_index"], key, err.reason) from err
 
     # ---------------------------------------------------------------- one episode
     def _check_episode(
@@ -273,7 +444,9 @@ class LeRobotWriter:
         frames: view -> uint8 [T, H, W, 3]; state float32 [T, S]; action float32 [T, A];
         env_state float32 [T, E] (`observation.environment_state`), given iff the schema has
         env_state_names. seed and extra (JSON-able) are kept in the commit record and in
-        `meta/pvi_seeds.json`.
+        `meta/pvi_seeds.json`. An episode that fails validation is refused before anything is
+        written; one that fails while being written is rolled back (its files cut back to the
+        committed episodes) before the error propagates.
         """
         state = np.asarray(state, dtype=np.float32)
         action = np.asarray(action, dtype=np.float32)
@@ -284,24 +457,47 @@ class LeRobotWriter:
         n = self._check_episode(frames, state, action, env_state)
         vectors = {OBS_STATE: state, OBS_ENV_STATE: env_state, ACTION: action}
         vectors = {k: vectors[k] for k in self.schema.vector_features()}
+        try:
+            return self._write_episode(frames, vectors, n, task, seed, extra)
+        except BaseException:
+            self._recover()  # nothing of the failed episode stays visible
+            raise
+
+    def _write_episode(self, frames, vectors, n: int, task: str, seed, extra) -> int:
+        s = self.schema
         ep = self.num_episodes
-        chunk, file = fmt.chunk_file(ep)
         start = self._records[-1]["dataset_to_index"] if self._records else 0
         tasks = self._tasks()
         task_index = tasks.index(task) if task in tasks else len(tasks)
-        fps = self.schema.fps
+        fps = s.fps
 
         videos = {}
-        for view in self.schema.views:
+        for view in s.views:
             key = image_key(view)
-            final = self.root / fmt.VIDEO_PATH_V30.format(video_key=key, chunk_index=chunk, file_index=file)
-            with replacing(final) as tmp:
-                write_video(tmp, frames[view], fps, self.schema.video)
+            scratch = temp_path(self.root / "videos" / key / f"episode_{ep:06d}.mp4")
+            try:
+                write_video(scratch, frames[view], fps, s.video)
+                chunk, file, tail = self._target(key, scratch.stat().st_size)
+                final = self._video_path(key, {"chunk_index": chunk, "file_index": file})
+                first = int(tail["to_frame"]) if tail else 0
+                if s.packed:  # stream copy of the committed frames of the file + the new ones
+                    sources = ([(final, first)] if tail else []) + [(scratch, None)]
+                    with replacing(final) as tmp:
+                        concat_videos(tmp, sources, fps)
+                else:  # one file per episode: the encoder's file itself
+                    final.parent.mkdir(parents=True, exist_ok=True)
+                    os.replace(scratch, final)
+            finally:
+                scratch.unlink(missing_ok=True)
             videos[key] = {
                 "chunk_index": chunk,
                 "file_index": file,
-                "from_timestamp": 0.0,
-                "to_timestamp": n / fps,  # exact frame_count / fps, never a sum of probed durations
+                # exact frame_count / fps, never a sum of probed durations (#3177)
+                "from_timestamp": first / fps,
+                "to_timestamp": (first + n) / fps,
+                "from_frame": first,
+                "to_frame": first + n,
+                "file_bytes": final.stat().st_size,
                 "stats": image_stats(frames[view]),
             }
 
@@ -316,8 +512,13 @@ class LeRobotWriter:
                 "task_index": pa.array(np.full(n, task_index, dtype=np.int64)),
             }
         )
-        data_path = self.root / fmt.DATA_PATH_V30.format(chunk_index=chunk, file_index=file)
-        fmt.write_parquet_atomic(data_path, table)
+        last = self._entry(self._records[-1], None) if self._records else None
+        per_row = last["file_bytes"] / last["file_rows"] if last and "file_bytes" in last else 0.0
+        chunk, file, tail = self._target(None, per_row * n)
+        data_path = self._data_path({"chunk_index": chunk, "file_index": file})
+        before = self._committed_rows(data_path, self._file_records(None, tail)) if tail else []
+        self._write_data_file(data_path, [*before, table])
+        first_row = int(tail["file_rows"]) if tail else 0
 
         record = {
             "episode_index": ep,
@@ -326,7 +527,13 @@ class LeRobotWriter:
             "length": n,
             "seed": seed,
             "extra": extra or {},
-            "data": {"chunk_index": chunk, "file_index": file},
+            "data": {
+                "chunk_index": chunk,
+                "file_index": file,
+                "from_row": first_row,
+                "file_rows": first_row + n,
+                "file_bytes": data_path.stat().st_size,
+            },
             "dataset_from_index": start,
             "dataset_to_index": start + n,
             "videos": videos,
@@ -380,7 +587,23 @@ class LeRobotWriter:
                 feat["fps"] = s.fps
         return feats
 
-    def _episodes_table(self, tasks: list[str]) -> pa.Table:
+    def _episode_stats(self, rec: dict) -> dict[str, dict]:
+        """One episode's stats for every feature: vectors and cameras (kept in its commit record)
+        and the index columns (computed from the record: they are functions of it)."""
+        n, ep = rec["length"], rec["episode_index"]
+        frame_index = np.arange(n, dtype=np.int64)
+        stats = dict(rec["stats"])
+        for view in self.schema.views:
+            key = image_key(view)
+            stats[key] = rec["videos"][key]["stats"]
+        stats["timestamp"] = column_stats((frame_index / self.schema.fps).astype(np.float32))
+        stats["frame_index"] = column_stats(frame_index)
+        stats["episode_index"] = column_stats(np.full(n, ep, dtype=np.int64))
+        stats["index"] = column_stats(rec["dataset_from_index"] + frame_index)
+        stats["task_index"] = column_stats(np.full(n, rec["task_index"], dtype=np.int64))
+        return stats
+
+    def _episodes_table(self, tasks: list[str], stats: list[dict[str, dict]]) -> pa.Table:
         recs = self._records
         cols: dict[str, list] = {
             "episode_index": [r["episode_index"] for r in recs],
@@ -397,49 +620,35 @@ class LeRobotWriter:
                 cols[f"videos/{key}/{col}"] = [r["videos"][key][col] for r in recs]
         cols["meta/episodes/chunk_index"] = [0] * len(recs)
         cols["meta/episodes/file_index"] = [0] * len(recs)
-        for feat in self.schema.vector_features():
-            for stat in ("min", "max", "mean", "std", "count", "q01", "q99"):
-                cols[f"stats/{feat}/{stat}"] = [r["stats"][feat][stat] for r in recs]
-        cols["pvi/seed"] = [r["seed"] for r in recs]
-        types = {c: pa.int64() for c in cols if c.endswith("_index") or c in ("length", "pvi/seed")}
+        types = {c: pa.int64() for c in cols if c.endswith("_index") or c == "length"}
         types.update({c: pa.float64() for c in cols if c.endswith("_timestamp")})
         types["tasks"] = pa.list_(pa.string())
-        types.update(
-            {c: pa.list_(pa.float64()) for c in cols if c.startswith("stats/") and not c.endswith("count")}
-        )
-        types.update({c: pa.list_(pa.int64()) for c in cols if c.endswith("/count")})
-        return pa.table({c: pa.array(v, types.get(c)) for c, v in cols.items()})
-
-    def _aggregate_stats(self) -> dict:
-        """Exact state/action (and environment_state) stats over every committed frame; image
-        stats merged per episode."""
-        stats: dict[str, dict] = {}
-        parts: dict[str, list[np.ndarray]] = {k: [] for k in self.schema.vector_features()}
-        for rec in self._records:
-            path = self.root / fmt.DATA_PATH_V30.format(**rec["data"])
-            table = pq.read_table(path, columns=list(parts))
-            for name in parts:
-                col = table.column(name).combine_chunks()
-                parts[name].append(col.values.to_numpy().reshape(len(col), -1))
-        for name, arrs in parts.items():
-            stats[name] = compute_stats(np.concatenate(arrs))
-        for view in self.schema.views:
-            key = image_key(view)
-            stats[key] = merge_image_stats([r["videos"][key]["stats"] for r in self._records])
-        return stats
+        for feat in stats[0]:
+            # stats present for every episode (records of older writers may lack some quantiles)
+            for stat in [k for k in stats[0][feat] if all(k in s[feat] for s in stats)]:
+                col = f"stats/{feat}/{stat}"
+                cols[col] = [s[feat][stat] for s in stats]
+                types[col] = pa.list_(pa.int64()) if stat == "count" else _nested_float_type(cols[col][0])
+        cols["pvi/seed"] = [r["seed"] for r in recs]
+        types["pvi/seed"] = pa.int64()
+        return pa.table({c: pa.array(v, types[c]) for c, v in cols.items()})
 
     def finalize(self) -> Path:
         """Rebuild every metadata file from the commit records; `meta/info.json` is written last."""
-        self._remove_uncommitted()
+        self._recover()
         if not self._records:
             return self.root
         tasks = self._tasks()
         meta = self.root / "meta"
+        stats = [self._episode_stats(r) for r in self._records]
         fmt.write_parquet_atomic(meta / "tasks.parquet", fmt.tasks_table(tasks))
         fmt.write_parquet_atomic(
-            self.root / fmt.EPISODES_PATH_V30.format(chunk_index=0, file_index=0), self._episodes_table(tasks)
+            self.root / fmt.EPISODES_PATH_V30.format(chunk_index=0, file_index=0),
+            self._episodes_table(tasks, stats),
         )
-        write_json_atomic(meta / "stats.json", self._aggregate_stats())
+        # LeRobot's aggregate_stats over the per-episode stats (min/max exact, mean/std pooled,
+        # quantiles count-weighted averages of the episodes').
+        write_json_atomic(meta / "stats.json", {k: aggregate_stats([s[k] for s in stats]) for k in stats[0]})
         seeds = {
             "episodes": [
                 {"episode_index": r["episode_index"], "task": r["task"], "seed": r["seed"], **r["extra"]}
@@ -448,19 +657,20 @@ class LeRobotWriter:
         }
         write_json_atomic(self.root / fmt.SEEDS_FILE, seeds)
         total = self._records[-1]["dataset_to_index"]
+        s = self.schema
         info = {
             "codebase_version": fmt.V30,
-            "robot_type": self.schema.robot_type,
+            "robot_type": s.robot_type,
             "total_episodes": len(self._records),
             "total_frames": total,
             "total_tasks": len(tasks),
-            "chunks_size": fmt.CHUNKS_SIZE,
-            "data_files_size_in_mb": 100,
-            "video_files_size_in_mb": 200,
-            "fps": int(self.schema.fps),
+            "chunks_size": s.chunks_size,
+            "data_files_size_in_mb": s.data_files_size_in_mb,
+            "video_files_size_in_mb": s.video_files_size_in_mb,
+            "fps": int(s.fps),
             "splits": {"train": f"0:{len(self._records)}"},
             "data_path": fmt.DATA_PATH_V30,
-            "video_path": fmt.VIDEO_PATH_V30 if self.schema.views else None,
+            "video_path": fmt.VIDEO_PATH_V30 if s.views else None,
             "features": self._features(),
         }
         write_json_atomic(meta / "info.json", info)

@@ -1,8 +1,11 @@
 """MP4 encode/decode with PyAV: one video stream per camera, frame i at exactly i / fps.
 
 Encoding puts every frame on an exact grid (stream time base 1/fps, pts = i), which is what
-LeRobot's timestamp lookups need (reference `lerobot_format.md` §4.1). Decoding is sequential:
-a whole file, or the `[from_s, to_s)` range of a v3.0 file holding several episodes, in one pass.
+LeRobot's timestamp lookups need (reference `lerobot_format.md` §4.1). `concat_videos` packs
+episodes into one v3.0 file by stream copy (packets remuxed with a frame offset, nothing
+re-encoded), so frames decode bit-identically to the per-episode encode. Decoding is sequential:
+a whole file, or the `[from_s, to_s)` range of a v3.0 file holding several episodes, in one pass
+that stops demuxing at the end of the range.
 
 `DECODE_COUNTS` counts decoded frames per file so tests (and benchmarks) can check that a work
 unit decodes each frame once.
@@ -102,6 +105,19 @@ def write_video(path: str | Path, frames: np.ndarray, fps: float, spec: VideoSpe
     return path
 
 
+def _decode_until(container, stream, hi: float):
+    """Frames of `stream` in decode order, without decoding packets whose dts is at or past `hi`
+    seconds (pts >= dts, so none of their frames is wanted): in a file packing several episodes
+    the next episode's frames are never decoded. The decoder is flushed at the end."""
+    for packet in container.demux(stream):
+        if packet.dts is not None and packet.size and float(packet.dts * stream.time_base) >= hi:
+            break
+        yield from packet.decode()  # the final empty packet flushes the decoder
+    else:
+        return
+    yield from stream.codec_context.decode(None)
+
+
 @dataclass
 class DecodedVideo:
     """frames uint8 [T, H, W, 3]; timestamps float64 [T] in seconds from the start of the file."""
@@ -132,8 +148,9 @@ def read_video(
             stream = container.streams.video[0]
             stream.thread_type = "AUTO"
             if from_s:
-                container.seek(int(from_s / stream.time_base), stream=stream, backward=True, any_frame=False)
-            for frame in container.decode(stream):
+                target = round(from_s / stream.time_base)  # round: k / fps must not fall a tick short
+                container.seek(target, stream=stream, backward=True, any_frame=False)
+            for frame in _decode_until(container, stream, hi):
                 DECODE_COUNTS[str(path)] += 1
                 ts = float(frame.pts * stream.time_base)
                 if ts < lo:
@@ -162,3 +179,82 @@ def probe_video(path: str | Path) -> dict:
             "fps": float(stream.average_rate) if stream.average_rate else None,
             "frames": stream.frames,
         }
+
+
+def _stream_params(stream) -> tuple:
+    """What stream copy needs equal between files: codec, size, pixel format, extradata."""
+    c = stream.codec_context
+    return (c.name, c.width, c.height, c.pix_fmt, bytes(c.extradata or b""))
+
+
+def concat_videos(path: str | Path, sources: list[tuple[str | Path, int | None]], fps: float) -> list[int]:
+    """Write `path` (an mp4) holding the frames of every source one after the other, by stream
+    copy: each source's packets are remuxed with their pts/dts shifted by the frames before them
+    (frame i of the result at exactly i / fps); nothing is re-encoded.
+
+    sources: (mp4 path, frames to keep or None for all); keeping the first k frames of a packed
+    file truncates it back to its first episodes. Every source must have the same codec, size,
+    pixel format and codec extradata (the same encoder settings) and frames on the 1/fps grid.
+    The output is byte-for-byte a function of the packets, so truncating a packed file gives the
+    file as it was. Returns the number of frames taken from each source. `path` is written
+    directly: callers that need an atomic commit write a temporary name and rename.
+    """
+    path = Path(path)
+    rate = Fraction(fps).limit_denominator(1001)
+    tb = 1 / rate
+    inputs = []
+    try:
+        for src, _ in sources:
+            if not Path(src).is_file():
+                raise VideoError(src, "video file not found")
+            inputs.append(av.open(str(src), mode="r"))
+        streams = []
+        for (src, _), container in zip(sources, inputs, strict=True):
+            if not container.streams.video:
+                raise VideoError(src, "no video stream")
+            streams.append(container.streams.video[0])
+        for (src, _), stream in zip(sources, streams, strict=True):
+            if _stream_params(stream) != _stream_params(streams[0]):
+                raise VideoError(
+                    src, f"cannot be concatenated by stream copy with {sources[0][0]} (other codec settings)"
+                )
+        taken: list[int] = []
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with av.open(str(path), mode="w", format="mp4") as out:
+            ostream = out.add_stream_from_template(streams[0], opaque=True)  # no encoder lookup (AV1: dav1d)
+            ostream.time_base = tb
+            # The template carries the source's probed bit rate into the mp4 'btrt' box; 0 lets
+            # the muxer derive it from the packets, so the bytes depend on the packets only.
+            ostream.codec_context.bit_rate = 0
+            offset = 0
+            for (src, limit), stream in zip(sources, streams, strict=True):
+                frames, last = 0, -1
+                for packet in stream.container.demux(stream):
+                    if packet.size == 0 or packet.pts is None:
+                        continue
+                    idx = packet.pts * stream.time_base / tb
+                    didx = (packet.dts if packet.dts is not None else packet.pts) * stream.time_base / tb
+                    if idx.denominator != 1 or didx.denominator != 1:
+                        raise VideoError(
+                            src,
+                            f"packet at {float(packet.pts * stream.time_base)} s is off the 1/{fps} s grid",
+                        )
+                    if limit is not None and idx >= limit:
+                        continue
+                    packet.stream = ostream
+                    packet.time_base = tb
+                    packet.pts, packet.dts, packet.duration = offset + int(idx), offset + int(didx), 1
+                    out.mux(packet)
+                    frames, last = frames + 1, max(last, int(idx))
+                if last + 1 != frames:
+                    raise VideoError(src, f"frames are not numbered 0..{frames - 1} on the 1/{fps} s grid")
+                if limit is not None and frames != limit:
+                    raise VideoError(src, f"has {frames} frames, fewer than the {limit} to keep")
+                taken.append(frames)
+                offset += frames
+    except av.error.FFmpegError as err:
+        raise VideoError(path, f"cannot remux ({type(err).__name__}: {err.strerror})") from err
+    finally:
+        for container in inputs:
+            container.close()
+    return taken

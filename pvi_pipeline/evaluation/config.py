@@ -67,7 +67,9 @@ class EvalConfig(BaseModel):
         if self.policy != "run" and self.server:
             raise ValueError(f"--server and --policy {self.policy} are exclusive")
         if self.temporal_ensemble is not None and (self.server or self.policy != "run"):
-            raise ValueError("--temporal-ensemble applies to a run evaluated in-process (not --server or --policy)")
+            raise ValueError(
+                "--temporal-ensemble applies to a run evaluated in-process (not --server or --policy)"
+            )
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"tasks listed twice: {self.tasks}")
         return self

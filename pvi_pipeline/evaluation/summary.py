@@ -32,7 +32,11 @@ def eval_summary(cfg, facts: dict, to_run: int, already_done: int) -> str:
     if cfg.policy == "run":
         lines.append(
             f"  policy    {cfg.action_steps} actions per chunk"
-            + (f" (temporal ensemble m={cfg.temporal_ensemble:g})" if cfg.temporal_ensemble is not None else "")
+            + (
+                f" (temporal ensemble m={cfg.temporal_ensemble:g})"
+                if cfg.temporal_ensemble is not None
+                else ""
+            )
             + f", {cfg.sample_steps} sampler steps, "
             f"cameras {h}x{w}, device {cfg.device}"
         )

@@ -59,6 +59,11 @@ class TrainConfig(_Strict):
     )
     checkpoint_every: int = Field(1000, ge=1, description="Save a checkpoint every N steps (and at the end).")
     log_every: int = Field(10, ge=1, description="Write a metrics.jsonl line every N steps.")
+    log: Literal["jsonl", "tensorboard"] = Field(
+        "jsonl",
+        description="Where training scalars go: metrics.jsonl always; `tensorboard` also writes event "
+        "files under RUN/tb/ (pip install 'pvi-pipeline[tensorboard]').",
+    )
     seed: int = Field(42, description="Seed for init, data order, noise and dropout.")
     task_weights: list[float] | None = Field(
         None, description="Sampling weight per cache (mixture); default: proportional to size."

@@ -3,11 +3,13 @@
     pvi-pipeline train --cache caches/demo --method base --out runs/base --steps 2000
     pvi-pipeline train --cache caches/demo --method pvi --init runs/base --aux vjepa2 --out runs/pvi
     pvi-pipeline train ... --out runs/pvi --resume             # continue from the last checkpoint
+    pvi-pipeline train ... --log tensorboard                   # + TensorBoard event files in runs/NAME/tb/
     pvi-pipeline train ... --method pvi --aux-positions --out runs/pvi-pos   # position-aware projector
     pvi-pipeline train --cache caches/demo --method base --env-state --out runs/lowdim   # + object poses
     torchrun --nproc-per-node 2 -m pvi_pipeline train ...      # data parallel (gloo CPU / NCCL GPU)
 
-Writes `runs/NAME/` (config.json, checkpoints/<step>/, metrics.jsonl, loss.png). Re-running with
+Writes `runs/NAME/` (config.json, checkpoints/<step>/, metrics.jsonl, loss.png, tb/ with --log
+tensorboard). Re-running with
 `--resume` continues exactly where the last complete checkpoint left off (on a finished run it
 says so and exits 0); SIGTERM / SIGUSR1 save a checkpoint and exit with code 75 (pre-empted:
 re-run with --resume), so `train && eval` never goes on with a partial model.
@@ -49,6 +51,12 @@ def command(
     lr: float = typer.Option(1e-4, help="Peak learning rate (linear warmup 5%, then cosine)."),
     checkpoint_every: int = typer.Option(1000, help="Checkpoint every N steps (and at the end)."),
     log_every: int = typer.Option(10, help="metrics.jsonl line every N steps."),
+    log: str = typer.Option(
+        "jsonl",
+        "--log",
+        help="jsonl: metrics.jsonl + loss.png; tensorboard: also TensorBoard event files in OUT/tb/ "
+        "(the same scalars; needs pip install 'pvi-pipeline[tensorboard]').",
+    ),
     seed: int = typer.Option(42, help="Seed for init, data order, noise and dropout."),
     task_weights: list[float] = typer.Option(
         None, "--task-weights", help="Sampling weight per --cache, in the same order (repeatable)."
@@ -107,6 +115,7 @@ def command(
             lr=lr,
             checkpoint_every=checkpoint_every,
             log_every=log_every,
+            log=log,
             seed=seed,
             task_weights=list(task_weights) if task_weights else None,
             env_state=env_state,
@@ -118,6 +127,10 @@ def command(
         )
     except ValidationError as err:
         raise options_error("train", err) from None
+    if cfg.log == "tensorboard":
+        from pvi_pipeline.training.metrics import check_tensorboard
+
+        check_tensorboard()
     result = train(cfg, resume=resume, overwrite=overwrite, device=device)
     import os
 

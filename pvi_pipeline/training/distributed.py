@@ -1,20 +1,19 @@
-"""Data parallel under `torchrun`: rank and world size read once, gradients averaged by hand.
+"""Data parallel under `torchrun`: rank and world size read once, gradients averaged by DDP.
 
-The policies train through `policy.loss(batch)`, not `forward`, so `DistributedDataParallel`'s
-forward hooks do not apply; a bucketed all-reduce after `backward()` does the same job.
+The policies train through `policy.loss(batch)`, not `forward`; `LossModule` is a `forward` that
+calls `policy.loss`, and `data_parallel_loss` wraps it in `DistributedDataParallel`, whose
+autograd hooks all-reduce each gradient bucket as soon as it is ready, so the communication
+overlaps the rest of the backward. A single process calls `policy.loss` itself (no wrapper).
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
 import torch.distributed as dist
-
-# All-reduce in buckets of this many elements (~100 MB of fp32) so paper-scale branches
-# (0.9 B trainable) do not need a second full copy of the gradients.
-BUCKET_NUMEL = 25_000_000
 
 
 @dataclass(frozen=True)
@@ -48,35 +47,65 @@ def shutdown_distributed(info: DistInfo) -> None:
         dist.destroy_process_group()
 
 
-def broadcast_parameters(params: list[torch.Tensor], info: DistInfo) -> None:
-    """Make every rank start from rank 0's weights."""
-    if not info.enabled:
-        return
-    with torch.no_grad():
-        for p in params:
-            dist.broadcast(p.data, src=0)
+class LossModule(torch.nn.Module):
+    """`forward(batch, **kw)` is `policy.loss(batch, **kw)`: the call DDP's hooks wrap."""
+
+    def __init__(self, policy: torch.nn.Module):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, batch: dict, **kwargs):
+        return self.policy.loss(batch, **kwargs)
 
 
-def average_gradients(params: list[torch.nn.Parameter], info: DistInfo) -> None:
-    """grad <- mean over ranks, in flat buckets (one collective per bucket)."""
+def data_parallel_loss(policy: torch.nn.Module, info: DistInfo, device: torch.device) -> Callable:
+    """The callable the loop computes the loss with: `policy.loss` itself in a single process,
+    else `policy` behind `LossModule` in `DistributedDataParallel` (gloo on CPU, NCCL on CUDA).
+
+    Wrap after the weights are final (fresh or restored from a checkpoint): the constructor
+    broadcasts rank 0's parameters, which every rank already holds, so a resume stays bit-exact.
+    DDP reduces the parameters with requires_grad (the method's trainable set; frozen ones are
+    left alone) to their mean over ranks, as the loop's loss scale expects (it divides by the
+    world size before the sum: for 2, 4, 8 ... ranks the same bits as the old sum-then-divide).
+
+    find_unused_parameters=False: every method's loss uses its whole trainable set each step
+    (what the method does not use, it freezes), so no per-step graph walk is needed; a trainable
+    parameter left without a gradient would be missed by the all-reduce, which
+    `check_reduced` turns into an error before the optimizer steps. Buffers are broadcast once,
+    at construction, not before every forward: the policies hold none that training changes.
+    Gradients live in the communication buckets (gradient_as_bucket_view), not in a second copy.
+    """
     if not info.enabled:
-        return
-    grads = [p.grad for p in params if p.grad is not None]
-    bucket: list[torch.Tensor] = []
-    numel = 0
-    for g in grads + [None]:
-        if g is not None:
-            bucket.append(g)
-            numel += g.numel()
-        if bucket and (g is None or numel >= BUCKET_NUMEL):
-            flat = torch.cat([b.reshape(-1) for b in bucket])
-            dist.all_reduce(flat, op=dist.ReduceOp.SUM)
-            flat /= info.world_size
-            offset = 0
-            for b in bucket:
-                b.copy_(flat[offset : offset + b.numel()].view_as(b))
-                offset += b.numel()
-            bucket, numel = [], 0
+        return policy.loss
+    cuda = device.type == "cuda"
+    index = (device.index if device.index is not None else torch.cuda.current_device()) if cuda else None
+    return torch.nn.parallel.DistributedDataParallel(
+        LossModule(policy),
+        device_ids=[index] if cuda else None,
+        output_device=index,
+        forward_sync_buffers=False,
+        find_unused_parameters=False,
+        gradient_as_bucket_view=True,
+    )
+
+
+def reduced_parameters(policy: torch.nn.Module, info: DistInfo) -> list[tuple[str, torch.nn.Parameter]]:
+    """The named parameters DDP all-reduces (those with requires_grad); none in a single process."""
+    if not info.enabled:
+        return []
+    return [(n, p) for n, p in policy.named_parameters() if p.requires_grad]
+
+
+def check_reduced(reduced: list[tuple[str, torch.nn.Parameter]]) -> None:
+    """After backward under DDP: every parameter DDP reduces got a gradient (else it went
+    un-averaged this step and DDP fails the next one); raise, naming them, before the update."""
+    missing = [n for n, p in reduced if p.grad is None]
+    if missing:
+        raise RuntimeError(
+            f"data parallel: {len(missing)} trainable parameters got no gradient this step "
+            f"({', '.join(missing[:5])}{', ...' if len(missing) > 5 else ''}); the method must freeze "
+            "what its loss does not use (requires_grad False), or DDP cannot average their gradients"
+        )
 
 
 def all_sum(value: float, info: DistInfo) -> float:

@@ -1,9 +1,10 @@
 """The training loop: one trainer for every method (the policy decides what trains).
 
-Each step: next batch -> `policy.loss(batch)` -> backward -> all-reduce (data parallel) -> clip ->
-AdamW -> LR schedule. Checkpoints every `checkpoint_every` steps, at the end, and when a
-pre-emption signal arrives. Resuming restores weights, optimizer, scheduler, every RNG and the
-loader position, so a resumed run repeats the uninterrupted one bit for bit.
+Each step: next batch -> `policy.loss(batch)` -> backward (data parallel: DDP all-reduces the
+gradient buckets during it) -> clip -> AdamW -> LR schedule. Checkpoints every `checkpoint_every`
+steps, at the end, and when a pre-emption signal arrives. Resuming restores weights, optimizer,
+scheduler, every RNG and the loader position, so a resumed run repeats the uninterrupted one bit
+for bit.
 """
 
 from __future__ import annotations
@@ -86,8 +87,10 @@ def train_loop(
     stop_after:    stop (with a checkpoint) after this many steps in total; for tests and benches.
 
     Data parallel: each rank's loss is a masked mean over its own action steps; it is rescaled by
-    (local count x world / global count) before the gradient average, so the averaged gradient is
-    that of the masked mean over the whole global batch, as in a single process.
+    (local count x world / global count) before the gradient average (DDP: sum over ranks / world),
+    so the averaged gradient is that of the masked mean over the whole global batch, as in a
+    single process. The policy is wrapped in DDP after the weights are restored (resume) and
+    DDP's constructor makes every rank start from rank 0's weights.
     """
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -101,15 +104,18 @@ def train_loop(
     start, elapsed0 = 0, 0.0
     if resume_from is not None:
         start, elapsed0 = _restore(resume_from, trainable, optimizer, scheduler, loader, dist_info, device)
-    else:
-        distributed.broadcast_parameters(params, dist_info)
+    # after the restore: DDP broadcasts rank 0's (restored, hence identical) weights to every rank
+    loss_fn = distributed.data_parallel_loss(policy, dist_info, device)
+    reduced = distributed.reduced_parameters(policy, dist_info)
 
     use_bf16 = cfg.mixed_precision == "bf16" or (cfg.mixed_precision == "auto" and device.type == "cuda")
     autocast = (
         (lambda: torch.autocast(device_type=device.type, dtype=torch.bfloat16)) if use_bf16 else nullcontext
     )
     end = cfg.steps if stop_after is None else min(cfg.steps, stop_after)
-    log = MetricsLog(run_dir, resume_step=start, enabled=dist_info.is_main)
+    log = MetricsLog(
+        run_dir, resume_step=start, enabled=dist_info.is_main, tensorboard=cfg.log == "tensorboard"
+    )
     bar = _progress_bar(start, cfg.steps, enabled=progress and dist_info.is_main)
 
     noise_fn = _global_noise_fn(policy, cfg, dist_info)
@@ -145,12 +151,12 @@ def train_loop(
             count = _loss_count(batch)
             global_count = distributed.all_sum(count, dist_info)
             with autocast():
-                out = policy.loss(batch, **noise_fn(step, batch))
+                out = loss_fn(batch, **noise_fn(step, batch))
             loss, extra = out if isinstance(out, tuple) else (out, {})
             scale = count * dist_info.world_size / global_count if dist_info.enabled else 1.0
             optimizer.zero_grad(set_to_none=True)
-            (loss.float() * scale).backward()
-            distributed.average_gradients(params, dist_info)
+            (loss.float() * scale).backward()  # DDP: gradients averaged over ranks when it returns
+            distributed.check_reduced(reduced)
             grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=False)
             lr = optimizer.param_groups[0]["lr"]
             optimizer.step()

@@ -1,4 +1,5 @@
-"""Training feedback on disk: `metrics.jsonl`, `loss.png`, and TensorBoard when it is installed."""
+"""Training feedback on disk: `metrics.jsonl`, `loss.png`, and TensorBoard event files (`train --log
+tensorboard`) with the same scalars."""
 
 from __future__ import annotations
 
@@ -33,7 +34,9 @@ class MetricsLog:
     so they are cut to keep one line per step (the resumed values are bit-identical anyway).
     """
 
-    def __init__(self, run_dir: Path, resume_step: int = 0, enabled: bool = True) -> None:
+    def __init__(
+        self, run_dir: Path, resume_step: int = 0, enabled: bool = True, tensorboard: bool = False
+    ) -> None:
         self.path = Path(run_dir) / METRICS_FILE
         self.enabled = enabled
         self._tb = None
@@ -41,7 +44,8 @@ class MetricsLog:
             return
         keep = [r for r in read_metrics(run_dir) if r.get("step", 0) <= resume_step] if resume_step else []
         self.path.write_text("".join(json.dumps(r) + "\n" for r in keep))
-        self._tb = _tensorboard_writer(Path(run_dir) / TB_DIR, resume_step)
+        if tensorboard:
+            self._tb = tensorboard_writer(Path(run_dir) / TB_DIR, resume_step)
 
     def log(self, row: dict) -> None:
         if not self.enabled:
@@ -59,21 +63,25 @@ class MetricsLog:
             self._tb = None
 
 
-def _tensorboard_writer(log_dir: Path, resume_step: int):
-    """A SummaryWriter if `tensorboard` is importable, else None (TensorBoard is optional)."""
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:
-        return None
+def tensorboard_writer(log_dir: Path, resume_step: int):
+    """A SummaryWriter on `log_dir`; a resumed run purges the events after its checkpoint step, as
+    metrics.jsonl drops its lines, so the curves have one point per step."""
+    from torch.utils.tensorboard import SummaryWriter
+
     return SummaryWriter(str(log_dir), purge_step=resume_step or None)
 
 
-def tensorboard_available() -> bool:
+def check_tensorboard() -> None:
+    """`--log tensorboard` needs the optional package: say how to get it before training starts."""
     try:
-        import torch.utils.tensorboard  # noqa: F401
+        import tensorboard  # noqa: F401
     except ImportError:
-        return False
-    return True
+        from pvi_pipeline.errors import UserError
+
+        raise UserError(
+            "--log tensorboard: the tensorboard package is not installed; "
+            "pip install 'pvi-pipeline[tensorboard]' (or pip install tensorboard)"
+        ) from None
 
 
 def plot_loss(run_dir: Path) -> Path | None:

@@ -38,8 +38,9 @@ from pvi_pipeline.training.loop import LoopResult, train_loop
 from pvi_pipeline.training.run import CONFIG_FILE, read_record, write_record
 
 # Fields a resumed run need not repeat: `out` names the run; `torch_threads` is taken from the
-# record (and checked apart) so that a resume without --threads still uses the run's count.
-_RESUME_FREE = {"out", "torch_threads"}
+# record (and checked apart) so that a resume without --threads still uses the run's count; `log`
+# only adds event files beside metrics.jsonl.
+_RESUME_FREE = {"out", "torch_threads", "log"}
 
 
 @dataclass
@@ -529,6 +530,17 @@ def _train_owned(
 
         built = build_policy(cfg, prepared, info.rank, dev)
         loader = make_loader(cfg, record, info)
+        if progress and info.is_main:
+            from pvi_pipeline.training.summary import run_summary
+
+            samples = [s.size for s in getattr(loader, "loader", loader).sources]
+            resume_step = resume_from.step if resume_from is not None else None
+            print(
+                run_summary(
+                    cfg, record, built.policy, built.trainable, samples, dev, info.world_size, resume_step
+                ),
+                flush=True,
+            )
         metadata = {
             "format": "pvi-pipeline-run",
             "method": cfg.method,
