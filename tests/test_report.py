@@ -156,3 +156,20 @@ def test_loss_chart_continues_fine_tunes_after_their_base_and_labels_its_log_axi
     assert len(visible) >= 4  # 1-2-5 ticks over 1/350 .. 1, not only the decades
     labels = [t.get_text() for t in ax.get_yticklabels() if t.get_text()]
     assert "0.01" in labels and "0.1" in labels
+
+
+def test_memory_task_rows_show_the_current_frame_ceiling(tmp_path):
+    from pvi_pipeline.sim import get_task
+
+    for name in ("zero", "jitter"):
+        run_eval(
+            EvalConfig(
+                out=str(tmp_path / name), tasks=["cued_pick"], policy=name, episodes=1, videos=0,
+                image_size=(48, 64), progress=False,
+            )
+        )  # fmt: skip
+    text = build_report([tmp_path / "zero", tmp_path / "jitter"], tmp_path / "report").read_text()
+    assert "| Task | zero | jitter | chance floor | current-frame ceiling |" in text
+    row = next(line for line in text.splitlines() if line.startswith("| `cued_pick`"))
+    ceiling = get_task("cued_pick").current_frame_ceiling
+    assert row.rstrip(" |").endswith(f"{floor_cell('cued_pick')} | {100 * ceiling:.0f}")

@@ -24,6 +24,7 @@ from pvi_pipeline.evaluation.wilson import wilson_interval
 
 UNSEEN_MARK = "†"
 FLOOR_COLUMN = "chance floor"
+CEILING_COLUMN = "current-frame ceiling"
 
 
 @dataclass
@@ -93,8 +94,12 @@ def success_table(evals: list[EvalSummary], baseline: str) -> str:
     baseline rows (pp)."""
     base = next(e for e in evals if e.label == baseline)
     tasks = list(dict.fromkeys(t for e in evals for t in e.tasks))
-    header = "| Task | " + " | ".join(column_title(e) for e in evals) + f" | {FLOOR_COLUMN} |"
-    lines = [header, "|" + "---|" * (len(evals) + 2)]
+    # Memory tasks: the best a policy without history can do, beside the floor.
+    ceilings = {t: current_frame_ceiling(t) for t in tasks}
+    show_ceiling = any(c is not None for c in ceilings.values())
+    extra = [FLOOR_COLUMN] + ([CEILING_COLUMN] if show_ceiling else [])
+    header = "| Task | " + " | ".join([*map(column_title, evals), *extra]) + " |"
+    lines = [header, "|" + "---|" * (len(evals) + 1 + len(extra))]
     for task in tasks:
         cells = []
         for e in evals:
@@ -107,10 +112,16 @@ def success_table(evals: list[EvalSummary], baseline: str) -> str:
             others = [x.tasks[task] for x in evals if task in x.tasks and x is not e]
             value = f"**{r.pc:.1f}**" if _clearly_best(r, others) else f"{r.pc:.1f}"
             cells.append(f"{value} [{lo:.0f}–{hi:.0f}] ({r.successes}/{r.n}){mark}")
-        lines.append(f"| `{task}` | " + " | ".join([*cells, floor_cell(task)]) + " |")
-    lines.append("| **Average success** | " + " | ".join([*(_fmt_pc(e.average) for e in evals), "–"]) + " |")
+        cells.append(floor_cell(task))
+        if show_ceiling:
+            cells.append("–" if ceilings[task] is None else f"{100 * ceilings[task]:.0f}")
+        lines.append(f"| `{task}` | " + " | ".join(cells) + " |")
+    dashes = ["–"] * len(extra)
+    lines.append(
+        "| **Average success** | " + " | ".join([*(_fmt_pc(e.average) for e in evals), *dashes]) + " |"
+    )
     deltas = ["–" if e is base else _fmt_delta(e.average - base.average) for e in evals]
-    lines.append(f"| Δ vs. {base.label} (pp) | " + " | ".join([*deltas, "–"]) + " |")
+    lines.append(f"| Δ vs. {base.label} (pp) | " + " | ".join([*deltas, *dashes]) + " |")
     return "\n".join(lines)
 
 
@@ -123,6 +134,14 @@ def _clearly_best(r: TaskResult, others: list[TaskResult]) -> bool:
     """Bold only a result whose Wilson interval lies above every other column's: a higher rate
     with overlapping intervals is within noise (e.g. 3/4 vs 2/4)."""
     return bool(others) and all(r.ci95[0] > o.ci95[1] for o in others)
+
+
+def current_frame_ceiling(task: str) -> float | None:
+    """The task's current-frame ceiling (`TaskSpec.current_frame_ceiling`); None for a task whose
+    current frame suffices, or one not in the suite."""
+    from pvi_pipeline.sim.tasks import get_task, list_tasks
+
+    return get_task(task).current_frame_ceiling if task in list_tasks() else None
 
 
 def task_floor(task: str) -> dict | None:
