@@ -46,12 +46,17 @@ def chosen_sides(run: str, episodes: int, seed: int, action_steps: int = 8) -> l
             for t in range(spec.max_steps):  # as evaluation.rollout.run_rollout steps it
                 obs = env.step(policy.act(obs), render=policy.wants_frame(t + 1))
                 if chosen is None:
-                    chosen = next((side for side in ARMS if task.near(data, fingers, [cube(side)], REACH_M)), None)
+                    chosen = next(
+                        (side for side in ARMS if task.near(data, fingers, [cube(side)], REACH_M)), None
+                    )
                 if env.success():
                     success = True
                     break
             rows.append({"seed": s, "cue": task.cue, "chosen": chosen, "success": success})
-            print(f"  {Path(run).name} seed {s}: cue {task.cue}, went for {chosen}, success {success}", flush=True)
+            print(
+                f"  {Path(run).name} seed {s}: cue {task.cue}, went for {chosen}, success {success}",
+                flush=True,
+            )
     finally:
         env.close()
     return rows
@@ -85,7 +90,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--run", action="append", required=True, help="NAME=RUN_DIR; repeat")
     ap.add_argument("--episodes", type=int, default=50)
-    ap.add_argument("--seed", type=int, default=100_000, help="the eval --seed (rollout seeds 2^30 + seed + i)")
+    ap.add_argument(
+        "--seed", type=int, default=100_000, help="the eval --seed (rollout seeds 2^30 + seed + i)"
+    )
     ap.add_argument("--out", type=Path, default=None, help="JSON of every rollout")
     args = ap.parse_args()
     results = {}
