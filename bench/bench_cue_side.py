@@ -27,36 +27,44 @@ from pvi_pipeline.sim.tasks.base import ARMS
 REACH_M = 0.02  # a finger this close to a cube: the policy went for that cube
 
 
+class SideWatch:
+    """Wraps a policy for `run_rollout`: before each action it notes the first cube a finger
+    has come within REACH_M of (the env state after the previous step)."""
+
+    def __init__(self, policy):
+        self.policy = policy
+        self.wants_frame = policy.wants_frame
+
+    def reset(self, env, task, seed: int) -> None:
+        self.env, self.chosen = env, None
+        self.policy.reset(env, task, seed)
+
+    def act(self, obs):
+        from pvi_pipeline.sim.tasks.cued_pick import cube
+
+        if self.chosen is None:
+            task, data = self.env.task, self.env.data
+            self.chosen = next(
+                (s for s in ARMS if task.near(data, task._all_fingers, [cube(s)], REACH_M)), None
+            )
+        return self.policy.act(obs)
+
+
 def chosen_sides(run: str, episodes: int, seed: int, action_steps: int = 8) -> list[dict]:
+    from pvi_pipeline.evaluation.rollout import run_rollout
     from pvi_pipeline.evaluation.runtime import RunPolicy
     from pvi_pipeline.sim import get_task, make_env
-    from pvi_pipeline.sim.tasks.cued_pick import cube
 
-    policy = RunPolicy.from_run(run, action_steps=action_steps, sample_steps=4)
+    watch = SideWatch(RunPolicy.from_run(run, action_steps=action_steps, sample_steps=4))
     spec = get_task("cued_pick")
     rows = []
     env = make_env("cued_pick", image_size=tuple(_image_size(run)), render=True)
     try:
-        for s in rollout_seeds(seed, episodes):
-            obs = env.reset(s)
-            policy.reset(env, spec, s)
-            task, data = env.task, env.data
-            fingers = task._all_fingers
-            chosen, success = None, False
-            for t in range(spec.max_steps):  # as evaluation.rollout.run_rollout steps it
-                obs = env.step(policy.act(obs), render=policy.wants_frame(t + 1))
-                if chosen is None:
-                    chosen = next(
-                        (side for side in ARMS if task.near(data, fingers, [cube(side)], REACH_M)), None
-                    )
-                if env.success():
-                    success = True
-                    break
-            rows.append({"seed": s, "cue": task.cue, "chosen": chosen, "success": success})
-            print(
-                f"  {Path(run).name} seed {s}: cue {task.cue}, went for {chosen}, success {success}",
-                flush=True,
-            )
+        for s in rollout_seeds(seed, episodes):  # the eval's own rollout loop: the same actions
+            result = run_rollout(env, watch, spec, s, spec.max_steps)
+            rows.append({"seed": s, "cue": env.task.cue, "chosen": watch.chosen, "success": result.success})
+            print(f"  {Path(run).name} seed {s}: cue {env.task.cue}, went for {watch.chosen}, "
+                  f"success {result.success}", flush=True)  # fmt: skip
     finally:
         env.close()
     return rows

@@ -53,14 +53,9 @@ from pvi_pipeline.data.video import VideoError, VideoSpec, concat_videos, write_
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas.keys import ACTION, OBS_ENV_STATE, OBS_STATE, image_key
 
-# Storage-layout fields of DatasetSchema and their defaults (saved only when not the default, so
-# datasets from before they existed keep resuming).
-_LAYOUT_DEFAULTS = {
-    "packed": True,
-    "data_files_size_in_mb": fmt.DATA_FILES_SIZE_IN_MB,
-    "video_files_size_in_mb": fmt.VIDEO_FILES_SIZE_IN_MB,
-    "chunks_size": fmt.CHUNKS_SIZE,
-}
+# Storage-layout fields of DatasetSchema (saved only when not the default, so datasets from
+# before they existed keep resuming).
+_LAYOUT_FIELDS = ("packed", "data_files_size_in_mb", "video_files_size_in_mb", "chunks_size")
 
 
 @dataclass
@@ -103,7 +98,8 @@ class DatasetSchema:
         # env_state_names only when present and layout fields only when not the default: a
         # schema saved before they existed still equals its reloaded self, so those datasets resume.
         env = {"env_state_names": list(self.env_state_names)} if self.env_state_names else {}
-        layout = {k: getattr(self, k) for k, v in _LAYOUT_DEFAULTS.items() if getattr(self, k) != v}
+        defaults = {f.name: f.default for f in dataclasses.fields(self)}
+        layout = {k: getattr(self, k) for k in _LAYOUT_FIELDS if getattr(self, k) != defaults[k]}
         d = {
             "fps": self.fps,
             "views": list(self.views),
