@@ -112,6 +112,33 @@ def test_eval_info_has_lerobot_shape():
     json.dumps(info)  # serializable
 
 
+def test_boolean_outcomes_become_rates_and_old_parts_read_without_them(tmp_path):
+    from dataclasses import asdict, replace
+
+    outcomes = [
+        {"cue": "left", "went_for": w, "chose_cued_side": w == "left"}
+        for w in ("left", "right", "left", None)
+    ]
+    rows = [replace(_record("a", i, False), outcome=json.dumps(o)) for i, o in enumerate(outcomes)]
+    rows.append(_record("b", 0, True))  # a task without outcomes
+    info = build_eval_info(pa.Table.from_pylist([asdict(r) for r in rows], schema=rio.SCHEMA), {}, 1.0)
+    per_task = {t["task_id"]: t["metrics"] for t in info["per_task"]}
+    rate = per_task["a"]["outcome_rates"]
+    assert list(rate) == ["chose_cued_side"]  # the strings are not rates
+    assert (rate["chose_cued_side"]["n"], rate["chose_cued_side"]["of"], rate["chose_cued_side"]["pc"]) == (
+        2,
+        4,
+        50.0,
+    )
+    assert rate["chose_cued_side"]["ci95"] == pytest.approx([100 * x for x in wilson_interval(2, 4)])
+    assert per_task["b"]["outcome_rates"] == {} and info["per_episode"][1]["outcome"]["went_for"] == "right"
+    # A part written before the outcome column existed still reads (outcome "").
+    old = pa.Table.from_pylist([asdict(_record("a", 9, True))]).drop_columns(["outcome"])
+    (tmp_path / rio.PARTS_DIR).mkdir()
+    pq.write_table(old, tmp_path / rio.PARTS_DIR / "a__000009.parquet")
+    assert rio.read_parts(tmp_path)[0].outcome == ""
+
+
 def test_config_validation_and_resume_guard(tmp_path):
     with pytest.raises(ValueError, match="--run"):
         EvalConfig(out=str(tmp_path), tasks=["t"])

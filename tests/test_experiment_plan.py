@@ -69,3 +69,26 @@ def test_config_file_errors_name_the_file(tmp_path: Path):
     )
     with pytest.raises(UserError, match="(?s)bad.json.*unique"):
         load_experiment(str(bad))
+
+
+def test_changed_task_records_new_demos_and_later_fields_keep_old_names(tmp_path: Path):
+    from pvi_pipeline.sim import get_task
+
+    cue = load_experiment("cue")
+    assert get_task("cued_pick").revision > 0 and get_task("press_button").revision == 0
+    datasets = lambda plan: [s.output.name for s in plan.steps if s.argv[0] == "demos"]  # noqa: E731
+    assert datasets(plan_experiment(cue, tmp_path)) != [f"demos-{cue.demos.key()}"]
+    inj = load_experiment("injection")  # press_then_pick + press_button: revision 0
+    assert datasets(plan_experiment(inj, tmp_path)) == [f"demos-{inj.demos.key()}"]
+    # A field added later stays out of the key at its default, and acts when set.
+    run = cue.runs[1]
+    assert run.key_settings() == run.model_dump(mode="json", exclude={"aux_positions"})
+    pos = run.model_copy(update={"aux_positions": True})
+    ens = cue.eval.model_copy(update={"temporal_ensemble": 0.01})
+    assert ens.key() != cue.eval.key()
+    plan = plan_experiment(cue.model_copy(update={"runs": [run, pos], "eval": ens}), tmp_path)
+    trains = [s for s in plan.steps if s.argv[0] == "train" and "--aux" in s.argv]
+    assert ["--aux-positions" in s.argv for s in trains] == [False, True]
+    assert trains[0].output != trains[1].output
+    evals = [s for s in plan.steps if s.argv[0] == "eval"]
+    assert all(s.argv[s.argv.index("--temporal-ensemble") + 1] == "0.01" for s in evals)

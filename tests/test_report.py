@@ -173,3 +173,10 @@ def test_memory_task_rows_show_the_current_frame_ceiling(tmp_path):
     row = next(line for line in text.splitlines() if line.startswith("| `cued_pick`"))
     ceiling = get_task("cued_pick").current_frame_ceiling
     assert row.rstrip(" |").endswith(f"{floor_cell('cued_pick')} | {100 * ceiling:.0f}")
+    # Beside success, the task's own outcome: a zero policy never goes for a cube, so never the cued one.
+    outcome = next(line for line in text.splitlines() if line.startswith("| `cued_pick` | chose_cued_side"))
+    assert outcome.startswith("| `cued_pick` | chose_cued_side | 0.0 [0–79] (0/1) |")
+    assert outcome.rstrip(" |").endswith(f"| {100 * ceiling:.0f}")
+    info = json.loads((tmp_path / "zero" / "eval_info.json").read_text())
+    assert info["per_task"][0]["metrics"]["outcome_rates"]["chose_cued_side"]["of"] == 1
+    assert info["per_episode"][0]["outcome"]["went_for"] is None

@@ -28,6 +28,7 @@ def test_expert_picks_the_cued_cube(env, expert):
         _, ok = rollout_expert(TASK, seed, env=env, expert=expert)
         assert ok, f"expert failed on seed {seed}"
         assert not env.task.wrong_touched
+        assert env.task.outcome() == {"cue": env.task.cue, "went_for": env.task.cue, "chose_cued_side": True}
         sides.add(env.task.cue)
     assert sides == {"left", "right"}  # the 5 seeds cue both sides
 
@@ -38,7 +39,7 @@ def test_cue_is_not_in_the_environment_state(env):
     ]
 
 
-@pytest.mark.parametrize("seed", [0, 2])  # cue right, then left
+@pytest.mark.parametrize("seed", [0, 1])  # cue left, then right
 def test_picking_the_wrong_cube_fails(env, expert, seed):
     task = env.task
     task.plan = lambda data: task.pick_plan(data, task.other)
@@ -49,25 +50,24 @@ def test_picking_the_wrong_cube_fails(env, expert, seed):
     wrong = env.data.body(f"cube_{task.other}").xpos
     assert wrong[2] > 0.15, "the negative control should still lift the (wrong) cube"
     assert task.wrong_touched and not ok
+    assert task.outcome()["went_for"] == task.other and task.outcome()["chose_cued_side"] is False
 
 
-def _flipped_env(image_size):
-    """An env whose every episode has the same cube positions as the normal one, the cue flipped."""
-    env = make_env(TASK, image_size=image_size, render=True)
-    sample = env.task.sample_init
-
-    def flipped(rng):
-        init = sample(rng)
-        return {**init, "cue": 1 - init["cue"]}
-
-    env.task.sample_init = flipped
-    return env
+def test_seed_pairs_share_the_layout_with_opposite_cues(env):
+    for k in (0, 7, 2**29):
+        a, b = env.task.init_for_seed(2 * k), env.task.init_for_seed(2 * k + 1)
+        assert (int(a["cue"][0]), int(b["cue"][0])) == (0, 1)
+        for body in env.task.env_bodies:
+            np.testing.assert_array_equal(a[body], b[body])
+    other = env.task.init_for_seed(2)
+    assert not np.array_equal(other["cube_left"], env.task.init_for_seed(0)["cube_left"])
 
 
 def test_decision_step_frames_and_state_do_not_show_the_cue():
-    seed, size, look = 0, (48, 64), (20, CUE_STEPS, DECIDE_STEP)
+    size, look = (48, 64), (20, CUE_STEPS, DECIDE_STEP)
     runs = []
-    for env in (make_env(TASK, image_size=size, render=True), _flipped_env(size)):
+    for seed in (0, 1):  # one layout, both cues
+        env = make_env(TASK, image_size=size, render=True)
         expert = make_expert(TASK, env)
         obs, seen, actions = env.reset(seed), {}, []
         for t in range(1, DECIDE_STEP + 1):

@@ -4,11 +4,13 @@ Keys as LeRobot writes them: `per_episode` (+ `aggregated`) for a single task, a
 (`task_group`, `task_id`, `metrics`), `per_group` and `overall` for several; both shapes are
 always written. Rewards: the tasks have no dense reward, so `sum_reward` and `max_reward` are the
 sparse terminal reward (1.0 on success, else 0.0). Added fields are marked in the docstrings:
-`task`, `steps`, `in_training_tasks`, Wilson intervals (`pc_success_ci95`, percent).
+`task`, `steps`, `in_training_tasks`, Wilson intervals (`pc_success_ci95`, percent), the task's
+`outcome` per episode and `outcome_rates` per task (each boolean outcome as k/n with its interval).
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pyarrow as pa
@@ -35,6 +37,18 @@ def _summary(rows: list[dict]) -> dict:
     }
 
 
+def outcome_rates(outcomes: list[dict]) -> dict:
+    """{key: {"n": k, "of": n, "pc": ..., "ci95": [lo, hi]}} for every outcome key whose value is a
+    boolean in each of the rollouts (percent, Wilson 95 %)."""
+    keys = [k for k in (outcomes[0] if outcomes else {}) if all(isinstance(o.get(k), bool) for o in outcomes)]
+    rates = {}
+    for key in keys:
+        k, n = sum(o[key] for o in outcomes), len(outcomes)
+        lo, hi = wilson_interval(k, n)
+        rates[key] = {"n": k, "of": n, "pc": 100.0 * k / n, "ci95": [100.0 * lo, 100.0 * hi]}
+    return rates
+
+
 def build_eval_info(table: pa.Table, task_groups: dict[str, str], eval_s: float) -> dict:
     """LeRobot eval_info dict from a rollouts table (see `rollouts.SCHEMA`).
 
@@ -51,6 +65,7 @@ def build_eval_info(table: pa.Table, task_groups: dict[str, str], eval_s: float)
             "success": bool(r["success"]),
             "seed": r["seed"],
             "steps": r["steps"],  # added
+            "outcome": json.loads(r["outcome"]) if r.get("outcome") else {},  # added
         }
         for r in rows
     ]
@@ -64,6 +79,9 @@ def build_eval_info(table: pa.Table, task_groups: dict[str, str], eval_s: float)
             "video_paths": [r["video"] for r in task_rows if r["video"]],
             **{k: v for k, v in _summary(task_rows).items() if k != "video_paths"},
             "in_training_tasks": bool(task_rows[0]["in_training_tasks"]),  # added
+            "outcome_rates": outcome_rates(  # added
+                [json.loads(r["outcome"]) if r.get("outcome") else {} for r in task_rows]
+            ),
         }
         per_task.append({"task_group": task_groups.get(task, task), "task_id": task, "metrics": metrics})
     per_group = {}

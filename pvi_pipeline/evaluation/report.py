@@ -19,6 +19,7 @@ from pathlib import Path
 
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.evaluation.config import load_eval_config
+from pvi_pipeline.evaluation.eval_info import outcome_rates
 from pvi_pipeline.evaluation.rollouts import read_rollouts
 from pvi_pipeline.evaluation.wilson import wilson_interval
 
@@ -52,6 +53,8 @@ class EvalSummary:
     method: str
     run: Path | None
     tasks: dict[str, TaskResult] = field(default_factory=dict)
+    # task -> the eval_info `outcome_rates` of its rollouts (tasks with boolean outcomes only)
+    outcomes: dict[str, dict] = field(default_factory=dict)
 
     @property
     def average(self) -> float:
@@ -72,13 +75,42 @@ def load_eval_dir(path: str | Path) -> EvalSummary:
         res.successes += int(r["success"])
         res.n += 1
     run = saved.get("run") or saved.get("config", {}).get("run")
+    per_task = {
+        t: [json.loads(r["outcome"]) for r in rows if r["task"] == t and r.get("outcome")] for t in tasks
+    }
     return EvalSummary(
         label=path.name,
         path=path,
         method=saved.get("method", "?"),
         run=Path(run) if run else None,
         tasks=tasks,
+        outcomes={t: rates for t, o in per_task.items() if (rates := outcome_rates(o))},
     )
+
+
+def outcome_table(evals: list[EvalSummary]) -> str | None:
+    """Markdown: one row per (task, boolean outcome), one column per eval, and the task's
+    current-frame ceiling; None when no eval has outcomes."""
+    keys = list(dict.fromkeys((t, k) for e in evals for t, rates in e.outcomes.items() for k in rates))
+    if not keys:
+        return None
+    lines = [
+        "| Task | outcome | " + " | ".join(map(column_title, evals)) + f" | {CEILING_COLUMN} |",
+        "|" + "---|" * (len(evals) + 3),
+    ]
+    for task, key in keys:
+        cells = []
+        for e in evals:
+            r = e.outcomes.get(task, {}).get(key)
+            cells.append(
+                "–"
+                if r is None
+                else f"{r['pc']:.1f} [{r['ci95'][0]:.0f}–{r['ci95'][1]:.0f}] ({r['n']}/{r['of']})"
+            )
+        ceiling = current_frame_ceiling(task)
+        cells.append("–" if ceiling is None else f"{100 * ceiling:.0f}")
+        lines.append(f"| `{task}` | {key} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def _fmt_pc(x: float) -> str:
@@ -337,6 +369,21 @@ def plot_losses(evals: list[EvalSummary], path: Path) -> Path | None:
     return path
 
 
+def _outcome_section(evals: list[EvalSummary]) -> list[str]:
+    table = outcome_table(evals)
+    if table is None:
+        return []
+    return [
+        "## Task outcomes beside success",
+        "",
+        "What the tasks record about each rollout beside success (e.g. `chose_cued_side`: the policy "
+        "went for the cued cube first, memory apart from grasping), % with Wilson 95 % intervals.",
+        "",
+        table,
+        "",
+    ]
+
+
 def build_report(eval_dirs: list[str | Path], out: str | Path, baseline: str | None = None) -> Path:
     """Write `<out>/report.md`, `success.png` and (if any run has metrics) `loss.png`."""
     if not eval_dirs:
@@ -367,6 +414,7 @@ def build_report(eval_dirs: list[str | Path], out: str | Path, baseline: str | N
         "",
         "![success per task](success.png)",
         "",
+        *_outcome_section(evals),
         "## Parameters",
         "",
         param_table(evals),
@@ -402,6 +450,7 @@ def build_report(eval_dirs: list[str | Path], out: str | Path, baseline: str | N
                         }
                         for t, r in e.tasks.items()
                     },
+                    "outcome_rates": e.outcomes,
                 }
                 for e in evals
             },

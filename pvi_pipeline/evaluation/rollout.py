@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -25,6 +25,7 @@ class RolloutResult:
     time_s: float
     frames: np.ndarray | None = None
     aborted: bool = False  # the policy produced a non-finite action: the rollout failed there
+    outcome: dict = field(default_factory=dict)  # the task's `outcome()` when the rollout stopped
 
 
 def side_by_side(images: dict[str, np.ndarray]) -> np.ndarray:
@@ -99,4 +100,5 @@ def run_rollout(env, policy, task, seed: int, max_steps: int, record: bool = Fal
         time_s=time.perf_counter() - start,
         frames=np.stack(frames) if record else None,
         aborted=aborted,
+        outcome=env.task.outcome(),
     )

@@ -37,6 +37,7 @@ class RolloutRecord:
     policy: str  # run dir name or sanity policy name
     video: str = ""  # path relative to the eval dir, "" when not recorded
     aborted: bool = False  # stopped early on a non-finite policy action (counted as a failure)
+    outcome: str = ""  # JSON of the task's `outcome()` ("" for tasks without one, and old evals)
 
 
 SCHEMA = pa.schema(
@@ -51,6 +52,7 @@ SCHEMA = pa.schema(
         ("policy", pa.string()),
         ("video", pa.string()),
         ("aborted", pa.bool_()),
+        ("outcome", pa.string()),
     ]
 )
 
@@ -95,7 +97,7 @@ def read_parts(out_dir: str | Path) -> list[RolloutRecord]:
             raise UserError(
                 f"{f}: unreadable rollout part ({err}); delete it to re-run that rollout"
             ) from err
-        records.extend(RolloutRecord(**row) for row in rows)
+        records.extend(RolloutRecord(**(row | {"outcome": row["outcome"] or ""})) for row in rows)
     return records
 
 

@@ -209,6 +209,7 @@ def execute_unit(cfg_json: str, facts_json: str, unit: RolloutUnit) -> rollouts_
         policy=facts["label"],
         video=video,
         aborted=result.aborted,
+        outcome=json.dumps(result.outcome, sort_keys=True) if result.outcome else "",
     )
     rollouts_io.write_part(cfg.out, record)
     return record

@@ -10,16 +10,27 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
+from typing import ClassVar
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
+    # Fields added after artifacts were keyed: at their default they stay out of the key, so the
+    # folders of earlier experiments keep their names.
+    later_fields: ClassVar[frozenset[str]] = frozenset()
+
+    def key_settings(self, exclude: frozenset[str] = frozenset()) -> dict:
+        settings = self.model_dump(mode="json", exclude=set(exclude))
+        for name in self.later_fields - exclude:
+            if getattr(self, name) == type(self).model_fields[name].default:
+                del settings[name]
+        return settings
 
     def key(self) -> str:
         """Short content hash: the folder name of the artifact these settings produce."""
-        blob = json.dumps(self.model_dump(mode="json"), sort_keys=True).encode()
+        blob = json.dumps(self.key_settings(), sort_keys=True).encode()
         return hashlib.sha256(blob).hexdigest()[:10]
 
 
@@ -55,9 +66,11 @@ class RunConfig(_Strict):
     aux: list[str] = []
     zero_init: bool = True
     freeze_projector: bool = False
+    aux_positions: bool = False  # position-aware injection (`train --aux-positions`)
     # Overrides of the experiment's extract settings for this run alone (e.g. frames for the
     # `frames` study); a run with overrides gets its own cache (and its own base run).
     extract: dict = {}
+    later_fields: ClassVar[frozenset[str]] = frozenset({"aux_positions"})
 
 
 class EvalConfig(_Strict):
@@ -68,6 +81,8 @@ class EvalConfig(_Strict):
     action_steps: int | None = None
     max_steps: int | None = None  # cap on env steps per rollout (default: the task's own)
     videos: int = 2
+    temporal_ensemble: float | None = None  # `eval --temporal-ensemble M` (ACT chunk averaging)
+    later_fields: ClassVar[frozenset[str]] = frozenset({"temporal_ensemble"})
 
 
 class ExperimentConfig(_Strict):

@@ -76,15 +76,14 @@ class SimEnv:
         return VIEWS if self.renderer is not None else ()
 
     def reset(self, seed: int) -> dict:
-        """Start pose + seeded task layout. The RandomState is the env's own (no globals)."""
+        """Start pose + seeded task layout (the task's init_for_seed: its own RandomState, no globals)."""
         if seed is None:
             raise ValueError("SimEnv.reset needs an integer seed (episodes must be reproducible)")
         self.seed = int(seed)
-        rng = np.random.RandomState(self.seed)
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[:NUM_ARM_QPOS] = HOME_QPOS
         self.data.ctrl[:] = HOME_QPOS
-        self.task.apply_init(self.data, self.task.sample_init(rng))
+        self.task.apply_init(self.data, self.task.init_for_seed(self.seed))
         self.task.reset_episode()
         mujoco.mj_forward(self.model, self.data)
         self.t = 0

@@ -119,4 +119,8 @@ def command(
         typer.echo(
             f"{label}: {m['pc_success']:.1f}% [{lo:.0f}-{hi:.0f}] ({m['n_success']}/{m['n_episodes']})"
         )
+        for key, r in m["outcome_rates"].items():
+            typer.echo(
+                f"  {key}: {r['pc']:.1f}% [{r['ci95'][0]:.0f}-{r['ci95'][1]:.0f}] ({r['n']}/{r['of']})"
+            )
     typer.echo(f"overall: {result.eval_info['overall']['pc_success']:.1f}% -> {result.out}")

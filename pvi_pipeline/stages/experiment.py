@@ -74,7 +74,8 @@ def plan_experiment(cfg: ExperimentConfig, root: Path, scheduler: str | None = N
     """Turn an experiment config into the ordered CLI steps that produce it under `root`."""
     plan = Plan()
     demos = cfg.demos
-    dataset = root / "datasets" / f"demos-{demos.key()}"
+    demos_key = _demos_key(demos)
+    dataset = root / "datasets" / f"demos-{demos_key}"
     task_flags = [a for t in demos.tasks for a in ("--task", t)]
     plan.add(
         Step(
@@ -97,7 +98,7 @@ def plan_experiment(cfg: ExperimentConfig, root: Path, scheduler: str | None = N
     sched = ["--scheduler", scheduler] if scheduler else []
 
     def cache_for(ex: ExtractConfig) -> Path:
-        cache = root / "caches" / f"cache-{_hash(demos.key(), ex.key())}.zarr"
+        cache = root / "caches" / f"cache-{_hash(demos_key, ex.key())}.zarr"
         enc_flags = [a for e in ex.encoders for a in ("--encoder", e)]
         return plan.add(
             Step(
@@ -169,6 +170,8 @@ def plan_experiment(cfg: ExperimentConfig, root: Path, scheduler: str | None = N
             argv.append("--no-zero-init")
         if run_cfg.freeze_projector:
             argv.append("--freeze-projector")
+        if run_cfg.aux_positions:
+            argv.append("--aux-positions")
         plan.add(Step(f"train {run_cfg.name}", argv, run))
 
         ev = cfg.eval
@@ -195,6 +198,8 @@ def plan_experiment(cfg: ExperimentConfig, root: Path, scheduler: str | None = N
             eargv += ["--action-steps", str(ev.action_steps)]
         if ev.max_steps:
             eargv += ["--max-steps", str(ev.max_steps)]
+        if ev.temporal_ensemble is not None:
+            eargv += ["--temporal-ensemble", str(ev.temporal_ensemble)]
         plan.evals[run_cfg.name] = plan.add(Step(f"eval {run_cfg.name}", eargv, out))
 
     # The report labels each column by its folder name: link the evals under the run names.
@@ -211,9 +216,17 @@ def plan_experiment(cfg: ExperimentConfig, root: Path, scheduler: str | None = N
     return plan
 
 
+def _demos_key(demos) -> str:
+    """The demos settings' key, and the revision of every task past its first (a changed task
+    records new demos; unchanged tasks keep their datasets' names)."""
+    from pvi_pipeline.sim import get_task
+
+    revisions = {t: get_task(t).revision for t in demos.tasks if get_task(t).revision}
+    return _hash(demos.key(), json.dumps(revisions, sort_keys=True)) if revisions else demos.key()
+
+
 def _run_key(run: RunConfig) -> str:
-    settings = run.model_dump(mode="json", exclude={"name"})
-    return json.dumps(settings, sort_keys=True)
+    return json.dumps(run.key_settings(exclude=frozenset({"name"})), sort_keys=True)
 
 
 def _link_evals(plan: Plan, exp_dir: Path) -> None:

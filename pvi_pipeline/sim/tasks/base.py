@@ -39,13 +39,16 @@ PICK_QUAT = {"left": rot_y(IDENTITY, 60.0), "right": rot_y(IDENTITY, -60.0)}
 class TaskSpec:
     """Registry entry. max_steps: episode length at 50 Hz. current_frame_ceiling: the best success
     rate a policy that sees only the current frame and state can reach, where the task makes the
-    current frame insufficient (memory tasks); None where the current frame suffices."""
+    current frame insufficient (memory tasks); None where the current frame suffices. revision:
+    bumped when a change alters the episodes a seed produces, so experiments record new demos
+    instead of reusing a dataset of the old task."""
 
     name: str
     family: str
     instruction: str
     max_steps: int
     current_frame_ceiling: float | None = None
+    revision: int = 0
 
 
 @dataclass
@@ -120,6 +123,10 @@ class Task:
         """Seeded initial conditions, e.g. {"box": [x, y, z, qw, qx, qy, qz]} for free bodies."""
         raise NotImplementedError
 
+    def init_for_seed(self, seed: int) -> dict[str, np.ndarray]:
+        """The initial conditions of episode `seed` (default: sample_init from its own RandomState)."""
+        return self.sample_init(np.random.RandomState(seed))
+
     def apply_init(self, data: mujoco.MjData, init: dict[str, np.ndarray]) -> None:
         """Write the initial conditions into data (default: free-joint poses named `<body>_joint`)."""
         for body, pose in init.items():
@@ -133,6 +140,11 @@ class Task:
 
     def success(self, data: mujoco.MjData) -> bool:
         raise NotImplementedError
+
+    def outcome(self) -> dict:
+        """Facts about how the episode went beside success, JSON-able (e.g. which object the
+        policy went for); booleans are summarised as rates by the eval. Default: none."""
+        return {}
 
     def environment_state_names(self) -> list[str]:
         """One name per `environment_state` dimension, e.g. `box.x`, `button.depth`."""

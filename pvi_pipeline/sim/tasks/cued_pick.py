@@ -13,7 +13,8 @@ the ceiling only by writing the cue into the robot's own pose while the lamp is 
 demonstrations never do.
 
 The cue side is a hidden latch: it stays out of `environment_state` (the two cube poses only), so
-the low-dim mode sees the current state only, too.
+the low-dim mode sees the current state only, too. Seeds come in counterbalanced pairs (2k, 2k+1:
+one layout, both cues; `init_for_seed`), so the layout carries no information about the side either.
 
 Success: the cued cube is pinched by a gripper (both fingers of one arm), above 10 cm and off the
 table, for HOLD_STEPS steps in a row, and no robot geom ever touched the other cube, nor was it
@@ -52,6 +53,8 @@ DECIDE_STEP = 100
 # One lamp per side on the table's far edge: a flat dome, no collision, only its colour changes.
 LAMP_XY = {"left": (-0.13, 0.76), "right": (0.13, 0.76)}
 LAMP_RADIUS = 0.025
+# A finger this close to a cube: the policy went for that cube (`outcome`).
+REACH_M = 0.02
 LAMP_DARK = (0.45, 0.42, 0.38, 1.0)
 LAMP_LIT = (1.0, 0.85, 0.1, 1.0)
 
@@ -72,6 +75,7 @@ class CuedPick(Task):
         instruction="pick up the target cube with the arm on its side",
         max_steps=280,
         current_frame_ceiling=0.5,  # a guess of the side (module docstring)
+        revision=1,  # 1: counterbalanced seed pairs (init_for_seed)
     )
     env_bodies = (cube("left"), cube("right"))
 
@@ -100,6 +104,15 @@ class CuedPick(Task):
         pose = lambda xy: np.array([xy[0], xy[1], CUBE_HALF, 1, 0, 0, 0])  # noqa: E731
         return {cube("left"): pose(left), cube("right"): pose(right), "cue": np.array([rng.randint(2)])}
 
+    def init_for_seed(self, seed: int):
+        """Counterbalanced: seeds 2k and 2k+1 share one cube layout (drawn from seed k) with
+        opposite cues (even seed: left). Over paired seeds the layout says nothing about the side,
+        so a policy cannot learn the side from where the cubes are. With a random cue per layout,
+        60 demos let a low-dim policy memorize each layout's side from the cube poses, the one
+        shortcut that makes the cue unnecessary in training and useless on new seeds."""
+        init = self.sample_init(np.random.RandomState(seed // 2))
+        return {**init, "cue": np.array([seed % 2])}
+
     def apply_init(self, data, init) -> None:
         for side in ARMS:
             data.joint(f"{cube(side)}_joint").qpos[:] = init[cube(side)]
@@ -114,6 +127,7 @@ class CuedPick(Task):
         self.steps = 0
         self.wrong_touched = False  # a robot geom touched the wrong cube, or it left the table
         self.lifted_steps = Streak()
+        self.went_for: str | None = None  # the first cube a finger came within REACH_M of
         self._light_lamps()
 
     def _light_lamps(self) -> None:
@@ -128,6 +142,15 @@ class CuedPick(Task):
         self._light_lamps()
         self.wrong_touched |= self.touches_wrong_cube(data)
         self.lifted_steps.update(self.cued_lifted(data))
+        if self.went_for is None:
+            self.went_for = next(
+                (s for s in ARMS if self.near(data, self._all_fingers, [cube(s)], REACH_M)), None
+            )
+
+    def outcome(self) -> dict:
+        """Memory apart from grasping: did the policy go for the cued cube (a policy without the
+        cue is at the 50 % ceiling here, however well it grasps)."""
+        return {"cue": self.cue, "went_for": self.went_for, "chose_cued_side": self.went_for == self.cue}
 
     def touches_wrong_cube(self, data) -> bool:
         """A robot geom touches (or a finger is on) the other cube, or it has left the table."""
