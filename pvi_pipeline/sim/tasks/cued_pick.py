@@ -7,7 +7,10 @@ both arms at home until DECIDE_STEP (2 s), so from CUE_STEPS to DECIDE_STEP ever
 the robot state and the environment state (the two cube poses) are identical for the two cue
 sides, given the same cube positions (tests/test_sim_cued_pick.py checks it bit for bit at
 CUE_STEPS and DECIDE_STEP). At the decision step a policy that sees only the current frame can at
-best guess the side: its current-frame ceiling is 50 %. An 8-frame window at 4 fps (1.75 s) still
+best guess the side: its current-frame ceiling is 50 %. The expert's first move after it opens the
+cued arm's gripper fully within OPEN_STEPS, so the choice is a large action at once (with a reach
+that starts by turning the wrist, left and right chunks at the decision step differ little, and
+the memory earns the loss almost nothing: measured on revision 1). An 8-frame window at 4 fps (1.75 s) still
 holds the lit lamp at DECIDE_STEP (it reaches back to step 12.5). A memoryless policy could beat
 the ceiling only by writing the cue into the robot's own pose while the lamp is lit, which the
 demonstrations never do.
@@ -50,6 +53,8 @@ WRONG_LIFT_Z = CUBE_HALF + 0.01
 CUE_STEPS = 50
 # The expert holds both arms at home until this step, then reaches for the cued cube.
 DECIDE_STEP = 100
+# Steps in which the cued arm's gripper opens after DECIDE_STEP, before the arm moves.
+OPEN_STEPS = 6
 # One lamp per side on the table's far edge: a flat dome, no collision, only its colour changes.
 LAMP_XY = {"left": (-0.13, 0.76), "right": (0.13, 0.76)}
 LAMP_RADIUS = 0.025
@@ -75,7 +80,7 @@ class CuedPick(Task):
         instruction="pick up the target cube with the arm on its side",
         max_steps=280,
         current_frame_ceiling=0.5,  # a guess of the side (module docstring)
-        revision=1,  # 1: counterbalanced seed pairs (init_for_seed)
+        revision=2,  # 1: counterbalanced seed pairs (init_for_seed); 2: the gripper opens first
     )
     env_bodies = (cube("left"), cube("right"))
 
@@ -189,7 +194,10 @@ class CuedPick(Task):
         plan.arm(side).extend(
             [
                 wp(DECIDE_STEP, home_xyz, home_quat, CLOSED),  # hold: no turn-in-place before it
-                wp(DECIDE_STEP + 28, home_xyz, q, CLOSED),  # turn in place (60 deg at ~0.04 rad/step)
+                # The choice shows at once: the cued arm's gripper opens fully in OPEN_STEPS (a
+                # full-range action, where the first steps of a reach differ little by side).
+                wp(DECIDE_STEP + OPEN_STEPS, home_xyz, home_quat, OPEN),
+                wp(DECIDE_STEP + 28, home_xyz, q, OPEN),  # turn in place (60 deg in 22 steps)
                 wp(DECIDE_STEP + 60, box + [0, 0, 0.08], q, OPEN),
                 wp(DECIDE_STEP + 90, box + [0, 0, 0.015], q, OPEN),
                 wp(DECIDE_STEP + 115, box + [0, 0, 0.015], q, CLOSED),
