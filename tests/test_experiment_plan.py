@@ -81,7 +81,7 @@ def test_changed_task_records_new_demos_and_later_fields_keep_old_names(tmp_path
     inj = load_experiment("injection")  # press_then_pick + press_button: revision 0
     assert datasets(plan_experiment(inj, tmp_path)) == [f"demos-{inj.demos.key()}"]
     # A field added later stays out of the key at its default, and acts when set.
-    run = cue.runs[1]
+    run = next(r for r in cue.runs if r.name == "pvi-vjepa2")
     assert run.key_settings() == run.model_dump(mode="json", exclude={"aux_positions"})
     pos = run.model_copy(update={"aux_positions": True})
     ens = cue.eval.model_copy(update={"temporal_ensemble": 0.01})
