@@ -10,12 +10,12 @@ sparse terminal reward (1.0 on success, else 0.0). Added fields are marked in th
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import pyarrow as pa
 
 from pvi_pipeline.atomic import write_json_atomic
+from pvi_pipeline.evaluation.rollouts import parse_outcome
 from pvi_pipeline.evaluation.wilson import wilson_interval
 
 EVAL_INFO_FILE = "eval_info.json"
@@ -65,7 +65,7 @@ def build_eval_info(table: pa.Table, task_groups: dict[str, str], eval_s: float)
             "success": bool(r["success"]),
             "seed": r["seed"],
             "steps": r["steps"],  # added
-            "outcome": json.loads(r["outcome"]) if r.get("outcome") else {},  # added
+            "outcome": parse_outcome(r),  # added
         }
         for r in rows
     ]
@@ -79,9 +79,7 @@ def build_eval_info(table: pa.Table, task_groups: dict[str, str], eval_s: float)
             "video_paths": [r["video"] for r in task_rows if r["video"]],
             **{k: v for k, v in _summary(task_rows).items() if k != "video_paths"},
             "in_training_tasks": bool(task_rows[0]["in_training_tasks"]),  # added
-            "outcome_rates": outcome_rates(  # added
-                [json.loads(r["outcome"]) if r.get("outcome") else {} for r in task_rows]
-            ),
+            "outcome_rates": outcome_rates([parse_outcome(r) for r in task_rows]),  # added
         }
         per_task.append({"task_group": task_groups.get(task, task), "task_id": task, "metrics": metrics})
     per_group = {}

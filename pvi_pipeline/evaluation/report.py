@@ -20,7 +20,7 @@ from pathlib import Path
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.evaluation.config import load_eval_config
 from pvi_pipeline.evaluation.eval_info import outcome_rates
-from pvi_pipeline.evaluation.rollouts import read_rollouts
+from pvi_pipeline.evaluation.rollouts import parse_outcome, read_rollouts
 from pvi_pipeline.evaluation.wilson import wilson_interval
 
 UNSEEN_MARK = "†"
@@ -75,9 +75,7 @@ def load_eval_dir(path: str | Path) -> EvalSummary:
         res.successes += int(r["success"])
         res.n += 1
     run = saved.get("run") or saved.get("config", {}).get("run")
-    per_task = {
-        t: [json.loads(r["outcome"]) for r in rows if r["task"] == t and r.get("outcome")] for t in tasks
-    }
+    per_task = {t: [parse_outcome(r) for r in rows if r["task"] == t and r.get("outcome")] for t in tasks}
     return EvalSummary(
         label=path.name,
         path=path,

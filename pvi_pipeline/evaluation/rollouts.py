@@ -9,6 +9,7 @@ uninterrupted one give the same table (up to the wall-clock `time_s` column).
 
 from __future__ import annotations
 
+import json
 import re
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -38,6 +39,11 @@ class RolloutRecord:
     video: str = ""  # path relative to the eval dir, "" when not recorded
     aborted: bool = False  # stopped early on a non-finite policy action (counted as a failure)
     outcome: str = ""  # JSON of the task's `outcome()` ("" for tasks without one, and old evals)
+
+
+def parse_outcome(row: dict) -> dict:
+    """The task's outcome dict of a rollouts-table row ({} for tasks without one, and old evals)."""
+    return json.loads(row["outcome"]) if row.get("outcome") else {}
 
 
 SCHEMA = pa.schema(
