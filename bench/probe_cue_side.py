@@ -13,8 +13,7 @@ import argparse
 
 import numpy as np
 
-from pvi_pipeline.cache.loader import to_torch
-from pvi_pipeline.cache.probe import cross_validated_r2
+from pvi_pipeline.cache.probe import cross_validated_r2, read_samples
 from pvi_pipeline.cache.store import CacheStore
 from pvi_pipeline.data.lerobot import load_episode
 
@@ -40,15 +39,10 @@ def main() -> None:
     for lo, hi in RANGES:
         pick = np.flatnonzero((frame >= lo) & (frame < hi))
         y = np.array([side[e] for e in episode[pick]])
-        for name in args.features.split(","):
-            dtype = store.layout.features[name].logical_dtype if name in store.layout.features else None
-            parts = []
-            for i in pick:
-                v = store.array(name, units[i]).oindex[[rows[i]]]
-                if dtype:
-                    v = to_torch(np.ascontiguousarray(v), dtype).float().numpy()
-                parts.append(np.asarray(v, dtype=np.float32))
-            r2, rmse = cross_validated_r2(np.concatenate(parts), y, episode[pick])
+        names = args.features.split(",")
+        values, order = read_samples(store, names, units[pick], rows[pick])
+        for name in names:
+            r2, rmse = cross_validated_r2(values[name], y[order], episode[pick][order])
             print(f"steps [{lo}, {hi}) n={len(pick)} {name:8s} R2 {r2:.3f} rmse {rmse:.3f}", flush=True)
 
 

@@ -73,6 +73,26 @@ def _env_state_names(store) -> list[str]:
     return []
 
 
+def read_samples(store, names: list[str], units: np.ndarray, rows: np.ndarray):
+    """({name: float32 [n, ...]}, order): the cached rows (units[i], rows[i]) of each feature, read
+    one unit at a time (large features: one chunk file per sample); row j of every array is sample
+    order[j]."""
+    from pvi_pipeline.cache.loader import to_torch
+
+    logical = {n: store.layout.features[n].logical_dtype for n in names if n in store.layout.features}
+    out = {name: [] for name in names}
+    order = []
+    for unit in dict.fromkeys(units):
+        mine = np.flatnonzero(units == unit)
+        order.append(mine)
+        for name in names:
+            values = store.array(name, unit).oindex[rows[mine]]
+            if name in logical:
+                values = to_torch(np.ascontiguousarray(values), logical[name]).float().numpy()
+            out[name].append(np.asarray(values, dtype=np.float32))
+    return {name: np.concatenate(parts) for name, parts in out.items()}, np.concatenate(order)
+
+
 def load_probe_data(store, features: list[str], max_samples: int, seed: int):
     """(X by feature [n, tokens, d] float32, target env_state [n, E], joints [n, S], episode ids [n]),
     at most `max_samples` samples drawn evenly at random (seeded) from the committed ones."""
@@ -87,22 +107,9 @@ def load_probe_data(store, features: list[str], max_samples: int, seed: int):
         manifest.column("dataset_index").to_numpy()[pick] * 1_000_000
         + manifest.column("episode_index").to_numpy()[pick]
     )
-    from pvi_pipeline.cache.loader import to_torch
-
-    logical = {name: store.layout.features[name].logical_dtype for name in features}
-    out = {name: [] for name in [*features, ENV_STATE_FEATURE, "state"]}
-    order = []  # positions in `pick` of the rows in the order they are read
-    for unit in dict.fromkeys(units):
-        mine = np.flatnonzero(units == unit)
-        order.append(mine)
-        for name in out:  # only the drawn rows (large features: one chunk file per sample)
-            values = store.array(name, unit).oindex[rows[mine]]
-            if name in logical:
-                values = to_torch(np.ascontiguousarray(values), logical[name]).float().numpy()
-            out[name].append(np.asarray(values, dtype=np.float32))
-    stacked = {name: np.concatenate(parts) for name, parts in out.items()}
+    stacked, order = read_samples(store, [*features, ENV_STATE_FEATURE, "state"], units, rows)
     feats = {name: stacked[name] for name in features}
-    episodes = episodes[np.concatenate(order)]
+    episodes = episodes[order]
     return feats, stacked[ENV_STATE_FEATURE], stacked["state"], episodes
 
 
