@@ -114,3 +114,42 @@ def test_data_wait_is_measured(caches):
     for _ in range(3):
         next(loader)
     assert loader.data_wait_s > 0
+
+
+def test_focus_oversamples_a_frame_range_exactly_and_resumes(caches):
+    """--focus-frames: one epoch draws each focused sample `repeat` times and every other sample
+    once; the order stays a pure function of the position, so a resume sees the same batches."""
+    a, _ = caches  # 4 episodes of 6..9 frames: frames 2..3 exist in each
+    n = a.manifest().num_rows  # 30
+    loader = CacheLoader(a.path, aux=[], with_vlm=False, batch_size=1, seed=0, focus=(2, 4, 3))
+    assert loader.num_samples == n + 2 * 8  # 8 focused samples, each drawn 2 more times
+    epoch = [s for k in range(loader.num_samples) for s in _ids(next(loader))]
+    counts = {s: epoch.count(s) for s in set(epoch)}
+    assert len(counts) == n
+    assert all(c == (3 if frame in (2, 3) else 1) for (_, frame), c in counts.items())
+
+    plain = CacheLoader(a.path, aux=[], with_vlm=False, batch_size=4, seed=0)
+    first = CacheLoader(a.path, aux=[], with_vlm=False, batch_size=4, seed=0, focus=(2, 4, 3))
+    want = [_ids(next(first)) for _ in range(8)]
+    assert want != [_ids(next(plain)) for _ in range(8)]
+    resumed = CacheLoader(a.path, aux=[], with_vlm=False, batch_size=4, seed=0, focus=(2, 4, 3))
+    resumed.load_state_dict(
+        CacheLoader(a.path, aux=[], with_vlm=False, batch_size=4, seed=0, focus=(2, 4, 3)).state_dict()
+        | {"next_batch": 3}
+    )
+    assert [_ids(next(resumed)) for _ in range(5)] == want[3:]
+    with pytest.raises(UserError, match="focus"):
+        plain.load_state_dict(first.state_dict())  # another sampling: not a resume of this run
+    with pytest.raises(UserError, match=r"no sample is anchored at frames \[50, 60\)"):
+        CacheLoader(a.path, aux=[], with_vlm=False, focus=(50, 60, 2))
+
+
+def test_read_batch_of_chosen_samples_equals_the_stream_batch(caches):
+    a, b = caches
+    loader = CacheLoader([a.path, b.path], batch_size=4, seed=5)
+    picks = loader.samples(2)
+    want = [next(loader) for _ in range(3)][2]
+    got = loader.read_batch(picks)
+    assert _ids(got) == _ids(want)
+    assert torch.equal(got[keys.B_VL_EMBS].float(), want[keys.B_VL_EMBS].float())
+    assert torch.equal(got[keys.B_STATE], want[keys.B_STATE])

@@ -92,3 +92,18 @@ def test_changed_task_records_new_demos_and_later_fields_keep_old_names(tmp_path
     assert trains[0].output != trains[1].output
     evals = [s for s in plan.steps if s.argv[0] == "eval"]
     assert all(s.argv[s.argv.index("--temporal-ensemble") + 1] == "0.01" for s in evals)
+
+
+def test_finetune_focus_reaches_train_and_its_key(tmp_path: Path):
+    cue = load_experiment("cue")
+    focused = cue.finetune.model_copy(update={"focus_frames": (84, 112), "focus_repeat": 8})
+    assert cue.finetune.key_settings().keys().isdisjoint({"focus_frames", "focus_repeat"})
+    assert focused.key() != cue.finetune.key()
+    plan = plan_experiment(cue.model_copy(update={"finetune": focused}), tmp_path)
+    trains = [s for s in plan.steps if s.argv[0] == "train"]
+    base, tunes = trains[0], trains[1:]
+    assert "--focus-frames" not in base.argv  # the base run keeps its own settings (and folder)
+    assert base.output == [s for s in plan_experiment(cue, tmp_path).steps if s.argv[0] == "train"][0].output
+    for step in tunes:
+        i = step.argv.index("--focus-frames")
+        assert step.argv[i + 1 : i + 4] == ["84:112", "--focus-repeat", "8"]

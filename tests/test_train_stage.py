@@ -465,3 +465,32 @@ def test_log_tensorboard_without_the_package_says_how_to_install_it(monkeypatch)
     monkeypatch.setitem(sys.modules, "tensorboard", None)  # import tensorboard -> ImportError
     with pytest.raises(UserError, match=r"pvi-pipeline\[tensorboard\]"):
         check_tensorboard()
+
+
+def test_focus_frames_are_recorded_and_sampled(demo_cache, tmp_path):
+    from pvi_pipeline.schemas.run import parse_frame_range
+    from pvi_pipeline.training import distributed
+    from pvi_pipeline.training.run import read_record
+    from pvi_pipeline.training.session import make_loader
+
+    out = tmp_path / "focus"
+    train(_cfg(demo_cache, out, steps=2, focus_frames=(0, 2), focus_repeat=5), progress=False)
+    record = read_record(out)
+    assert record.train.focus_frames == (0, 2) and record.train.focus_repeat == 5
+    loader = make_loader(record.train, record, distributed.DistInfo(0, 1, 0), background=False)
+    plain = make_loader(_cfg(demo_cache, out), record, distributed.DistInfo(0, 1, 0), background=False)
+    share = {
+        name: np.mean([f < 2 for k in range(40) for _, f in _ids_of(ld, k)])
+        for name, ld in (("focus", loader), ("plain", plain))
+    }
+    assert share["focus"] > 2.5 * share["plain"] > 0  # frames 0-1 drawn 5x as often
+    assert parse_frame_range("84:112") == (84, 112)
+    with pytest.raises(UserError, match="START:END"):
+        parse_frame_range("84")
+    with pytest.raises(ValueError, match="start < end"):
+        _cfg(demo_cache, out, focus_frames=(9, 3))
+
+
+def _ids_of(loader, k):
+    src = loader.sources
+    return [(src[c].ram["episode_index"][i], src[c].ram["frame_index"][i]) for c, i in loader.samples(k)]

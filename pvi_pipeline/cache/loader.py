@@ -10,7 +10,10 @@ Reading strategy (reference zarr_cache_bench.md §6.4):
 Order: the stream is a pure function of (seed, position). Global stream position `p` is drawn
 from cache `c(p)` (per-block seeded choice by the mixture weights); it is the `q`-th draw from
 that cache, and that cache's sample is `perm(seed, c, epoch = q // N_c)[q % N_c]`: a fresh
-uniform permutation of the whole cache each epoch, so no episode is re-read to shuffle. Rank `r`
+uniform permutation of the whole cache each epoch, so no episode is re-read to shuffle. With
+`focus` = (start, end, repeat), a cache's epoch lists each sample whose frame index is in
+[start, end) `repeat` times (the permutation runs over that longer list), so a short, decisive
+part of every episode is drawn `repeat` times as often. Rank `r`
 of `W` takes batch `k` = positions `[(k·W + r)·B, (k·W + r + 1)·B)`, so ranks are disjoint and
 together cover every epoch. `state_dict()` is just the next batch index: resume is exact.
 
@@ -118,6 +121,25 @@ class _Source:
         self.ram = ram
         self.logical = {n: feats[n].logical_dtype for n in self.large}
         self._arrays: dict[tuple[str, int], Any] = {}
+        self.set_focus(None)
+
+    def set_focus(self, focus: tuple[int, int, int] | None) -> None:
+        """order: the sample index of each draw of an epoch (None: each sample once)."""
+        self.order, self.draws = None, self.size
+        if focus is None:
+            return
+        start, end, repeat = focus
+        if not (0 <= start < end and repeat >= 1):
+            raise UserError(f"focus {focus}: need 0 <= start < end and repeat >= 1")
+        frames = self.ram["frame_index"]
+        hit = (frames >= start) & (frames < end)
+        if not hit.any():
+            raise UserError(
+                f"{self.store.path}: no sample is anchored at frames [{start}, {end}) (the cache's "
+                f"anchors run {int(frames.min())}..{int(frames.max())}); pick a range inside them"
+            )
+        self.order = np.repeat(np.arange(self.size), np.where(hit, repeat, 1))
+        self.draws = len(self.order)
 
     def read_large(self, i: int) -> dict[str, np.ndarray]:
         """Large features of sample i (one chunk read per feature), stored dtypes."""
@@ -142,6 +164,8 @@ class CacheLoader:
     embodiment_id: value of batch[B_EMBODIMENT] (one robot per cache set)
     env_state:  low-dim mode: also yield B_ENV_STATE (every cache must hold environment_state,
                 all of the same width)
+    focus:      (start, end, repeat): draw the samples anchored at frames [start, end) `repeat`
+                times as often (e.g. the steps where a memory task's decision is made)
 
     Batch (torch tensors): state [B, S] f32, action [B, H, A] f32 (both normalized to [-1, 1]),
     with env_state environment_state [B, E] f32 (normalized the same way),
@@ -165,6 +189,7 @@ class CacheLoader:
         prefetch: int = 2,
         embodiment_id: int = 0,
         env_state: bool = False,
+        focus: tuple[int, int, int] | None = None,
     ):
         if isinstance(paths, (str, Path)):
             paths = [paths]
@@ -175,6 +200,9 @@ class CacheLoader:
         if batch_size < 1:
             raise UserError(f"CacheLoader: batch_size must be >= 1, got {batch_size}")
         self.sources = [_Source(p, i, list(aux), with_vlm, env_state) for i, p in enumerate(paths)]
+        self.focus = None if focus is None else [int(v) for v in focus]
+        for source in self.sources:
+            source.set_focus(focus)
         if env_state:
             check_env_state([s.store for s in self.sources])
         self.aux = list(aux)
@@ -206,7 +234,8 @@ class CacheLoader:
 
     @property
     def num_samples(self) -> int:
-        return sum(s.size for s in self.sources)
+        """Draws in one epoch of the mixture (the samples, focus repeats counted)."""
+        return sum(s.draws for s in self.sources)
 
     @property
     def epoch(self) -> float:
@@ -244,7 +273,10 @@ class CacheLoader:
         perm = self._perms.get(key)
         if perm is None:
             rng = np.random.default_rng([self.seed, source, epoch])
-            perm = rng.permutation(self.sources[source].size)
+            src = self.sources[source]
+            perm = (
+                src.order[rng.permutation(src.draws)] if src.order is not None else rng.permutation(src.size)
+            )
             self._perms[key] = perm
             while len(self._perms) > 2 * len(self.sources):
                 self._perms.popitem(last=False)
@@ -263,8 +295,8 @@ class CacheLoader:
             choice, within = self._block(block)
             c = int(choice[off])
             q = int(self._counts_before(block)[c] + within[off])
-            size = self.sources[c].size
-            out.append((c, int(self._perm(c, q // size)[q % size])))
+            draws = self.sources[c].draws
+            out.append((c, int(self._perm(c, q // draws)[q % draws])))
         return out
 
     # -- reading ----------------------------------------------------------------------------
@@ -279,9 +311,15 @@ class CacheLoader:
         ]
 
     def _assemble(self, batch: int, large: list[dict[str, np.ndarray]]) -> dict[str, Any]:
-        import torch
+        return self._batch_of(self.samples(batch), large)
 
-        picks = self.samples(batch)
+    def read_batch(self, picks: list[tuple[int, int]]) -> dict[str, Any]:
+        """The batch of the given (cache index, sample index) pairs, read now (no prefetch): for
+        diagnostics that feed a policy chosen samples, e.g. the same step of paired episodes."""
+        return self._batch_of(picks, [self.sources[c].read_large(i) for c, i in picks])
+
+    def _batch_of(self, picks: list[tuple[int, int]], large: list[dict[str, np.ndarray]]) -> dict[str, Any]:
+        import torch
 
         def small(name: str) -> np.ndarray:
             return np.stack([self.sources[c].ram[name][i] for c, i in picks])
@@ -337,12 +375,13 @@ class CacheLoader:
             "batch_size": self.batch_size,
             "fingerprints": [s.store.fingerprint for s in self.sources],
             "weights": self.weights.tolist(),
+            "focus": self.focus,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         mine = self.state_dict()
-        for key in ("seed", "world_size", "batch_size", "fingerprints"):
-            if state[key] != mine[key]:
+        for key in ("seed", "world_size", "batch_size", "fingerprints", "focus"):
+            if state.get(key) != mine[key]:  # (states saved before `focus` existed have none)
                 raise UserError(
                     f"CacheLoader.load_state_dict: {key} was {state[key]!r}, this loader has {mine[key]!r}; "
                     "resume with the same caches and settings"

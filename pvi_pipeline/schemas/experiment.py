@@ -56,6 +56,10 @@ class TrainConfig(_Strict):
     seed: int = 0
     # Low-dim mode (`train --env-state`): for the base run; its fine-tunes inherit it.
     env_state: bool = False
+    # `train --focus-frames START:END --focus-repeat N`: oversample the decisive anchors.
+    focus_frames: tuple[int, int] | None = None
+    focus_repeat: int = Field(4, ge=1)
+    later_fields: ClassVar[frozenset[str]] = frozenset({"focus_frames", "focus_repeat"})
 
 
 class RunConfig(_Strict):

@@ -19,6 +19,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from pvi_pipeline.errors import UserError
+
 RUN_SCHEMA_VERSION = 1
 
 Method = Literal["base", "none", "pvi", "concat", "controlnet", "referencenet", "controlvla"]
@@ -28,6 +30,15 @@ AUX_METHODS = ("pvi", "concat", "controlnet", "referencenet", "controlvla")
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+
+def parse_frame_range(text: str) -> tuple[int, int]:
+    """ "84:112" -> (84, 112) (the --focus-frames START:END option)."""
+    try:
+        start, end = (int(v) for v in text.split(":"))
+    except ValueError:
+        raise UserError(f"--focus-frames {text!r}: expected START:END frame numbers, e.g. 84:112") from None
+    return start, end
 
 
 class TrainConfig(_Strict):
@@ -82,6 +93,15 @@ class TrainConfig(_Strict):
         "branch can tell where a token came from; off = the paper's plain projector. Only for "
         "methods with an aux projector.",
     )
+    focus_frames: tuple[int, int] | None = Field(
+        None,
+        description="Oversample the samples anchored at frames [start, end) of every episode "
+        "(e.g. where a memory task's decision is made), `focus_repeat` times as often; "
+        "default: every sample equally often.",
+    )
+    focus_repeat: int = Field(
+        4, ge=1, description="How many times as often --focus-frames samples are drawn."
+    )
     dropout: float | None = Field(None, ge=0, lt=1, description="Override the preset's dropout (N1.5: 0.2).")
     mixed_precision: Literal["auto", "bf16", "no"] = Field(
         "auto", description="auto: bf16 autocast on CUDA, full fp32 on CPU."
@@ -104,6 +124,8 @@ class TrainConfig(_Strict):
             raise ValueError(
                 f"method '{self.method}' takes no auxiliary features: drop --aux {' '.join(self.aux)}"
             )
+        if self.focus_frames is not None and not 0 <= self.focus_frames[0] < self.focus_frames[1]:
+            raise ValueError(f"--focus-frames {self.focus_frames}: need 0 <= start < end")
         if self.aux_positions and self.method not in AUX_METHODS:
             raise ValueError(
                 f"--aux-positions adds a position code in front of the aux projector; method "

@@ -125,6 +125,9 @@ def plan_experiment(cfg: ExperimentConfig, root: Path, scheduler: str | None = N
     def train_flags(tc) -> list[str]:
         flags = ["--steps", str(tc.steps), "--batch-size", str(tc.batch_size), "--lr", str(tc.lr)]
         flags += ["--preset", tc.preset, "--seed", str(tc.seed)]
+        if tc.focus_frames:
+            start, end = tc.focus_frames
+            flags += ["--focus-frames", f"{start}:{end}", "--focus-repeat", str(tc.focus_repeat)]
         return flags + (["--env-state"] if tc.env_state else [])
 
     def base_for(cache: Path) -> Path:

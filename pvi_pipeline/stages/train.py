@@ -82,6 +82,17 @@ def command(
         "otherwise). (V+T+H+W) x d_E parameters per encoder; the step-0 output still equals the "
         "base. Default off: the paper's plain projector (not yet chosen by measurement).",
     ),
+    focus_frames: str = typer.Option(
+        None,
+        "--focus-frames",
+        metavar="START:END",
+        help="Oversample the samples anchored at frames START..END-1 of every episode, where a "
+        "short part decides the rest (cued_pick: the arms start and choose a side at step 100, "
+        "so 84:112). Default: every sample equally often.",
+    ),
+    focus_repeat: int = typer.Option(
+        4, "--focus-repeat", help="With --focus-frames: draw those samples this many times as often."
+    ),
     dropout: float = typer.Option(None, help="Override the preset's dropout (N1.5: 0.2)."),
     device: str = typer.Option(None, help="cpu | cuda (default: cuda if available)."),
     threads: int = typer.Option(
@@ -99,7 +110,7 @@ def command(
     from pydantic import ValidationError
 
     from pvi_pipeline.errors import Preempted, options_error
-    from pvi_pipeline.schemas.run import TrainConfig
+    from pvi_pipeline.schemas.run import TrainConfig, parse_frame_range
     from pvi_pipeline.training.session import train
 
     try:
@@ -122,6 +133,8 @@ def command(
             zero_init=not no_zero_init,
             freeze_projector=freeze_projector,
             aux_positions=aux_positions,
+            focus_frames=parse_frame_range(focus_frames) if focus_frames else None,
+            focus_repeat=focus_repeat,
             dropout=dropout,
             torch_threads=threads,
         )

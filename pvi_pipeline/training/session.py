@@ -432,6 +432,7 @@ def make_loader(cfg: TrainConfig, record: RunRecord, info: distributed.DistInfo,
         world_size=info.world_size,
         weights=cfg.task_weights,
         env_state=bool(record.head.get("env_state_dim", 0)),
+        focus=(*cfg.focus_frames, cfg.focus_repeat) if cfg.focus_frames else None,
     )
     return BackgroundBatches(loader) if background else loader
 

@@ -38,10 +38,14 @@ def run_summary(
     start = f"resuming at step {resume_step}" if resume_step else "from step 0"
     base = f", init {cfg.init}" if cfg.init else ""
     threads = f", {torch.get_num_threads()} threads" if device.type == "cpu" else ""
+    focus = ""
+    if cfg.focus_frames:
+        start, end = cfg.focus_frames
+        focus = f"; frames {start}..{end - 1} of each episode drawn {cfg.focus_repeat}x as often"
     return "\n".join(
         [
             f"train {cfg.method} ({cfg.preset} preset{base}) -> {cfg.out}",
-            f"  data      {samples:,} samples from {caches}",
+            f"  data      {samples:,} samples from {caches}{focus}",
             f"  inputs    {', '.join(inputs)}",
             f"  params    {_count(n_train)} trainable of {_count(n_total)} ({100 * n_train / max(n_total, 1):.1f} %)",
             f"  schedule  {cfg.steps:,} steps x batch {cfg.batch_size} = {cfg.steps * cfg.batch_size / max(samples, 1):.1f} "
