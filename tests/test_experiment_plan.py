@@ -84,8 +84,9 @@ def test_changed_task_records_new_demos_and_later_fields_keep_old_names(tmp_path
     run = next(r for r in cue.runs if r.name == "pvi-vjepa2")
     assert run.key_settings() == run.model_dump(mode="json", exclude={"aux_positions"})
     pos = run.model_copy(update={"aux_positions": True})
-    ens = cue.eval.model_copy(update={"temporal_ensemble": 0.01})
-    assert ens.key() != cue.eval.key()
+    ens = cue.eval  # the cue study ensembles its chunks
+    unensembled = ens.model_copy(update={"temporal_ensemble": None})
+    assert "temporal_ensemble" not in unensembled.key_settings() and ens.key() != unensembled.key()
     plan = plan_experiment(cue.model_copy(update={"runs": [run, pos], "eval": ens}), tmp_path)
     trains = [s for s in plan.steps if s.argv[0] == "train" and "--aux" in s.argv]
     assert ["--aux-positions" in s.argv for s in trains] == [False, True]
@@ -96,14 +97,16 @@ def test_changed_task_records_new_demos_and_later_fields_keep_old_names(tmp_path
 
 def test_finetune_focus_reaches_train_and_its_key(tmp_path: Path):
     cue = load_experiment("cue")
-    focused = cue.finetune.model_copy(update={"focus_frames": (84, 112), "focus_repeat": 8})
-    assert cue.finetune.key_settings().keys().isdisjoint({"focus_frames", "focus_repeat"})
-    assert focused.key() != cue.finetune.key()
-    plan = plan_experiment(cue.model_copy(update={"finetune": focused}), tmp_path)
+    assert cue.finetune.focus_frames == (84, 112)  # the recipe that made the branch use the cue
+    plain = cue.finetune.model_copy(update={"focus_frames": None, "focus_repeat": 4})
+    assert plain.key_settings().keys().isdisjoint({"focus_frames", "focus_repeat"})
+    assert plain.key() != cue.finetune.key()
+    plan = plan_experiment(cue, tmp_path)
     trains = [s for s in plan.steps if s.argv[0] == "train"]
     base, tunes = trains[0], trains[1:]
     assert "--focus-frames" not in base.argv  # the base run keeps its own settings (and folder)
-    assert base.output == [s for s in plan_experiment(cue, tmp_path).steps if s.argv[0] == "train"][0].output
+    unfocused = plan_experiment(cue.model_copy(update={"finetune": plain}), tmp_path)
+    assert base.output == next(s for s in unfocused.steps if s.argv[0] == "train").output
     for step in tunes:
         i = step.argv.index("--focus-frames")
         assert step.argv[i + 1 : i + 4] == ["84:112", "--focus-repeat", "8"]
