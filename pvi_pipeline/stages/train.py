@@ -80,7 +80,8 @@ def command(
         "to each aux encoder's tokens before the projector, so the branch knows where each token "
         "came from (the DiT's cross-attention and V-JEPA2's RoPE tokens carry no position "
         "otherwise). (V+T+H+W) x d_E parameters per encoder; the step-0 output still equals the "
-        "base. Default off: the paper's plain projector (not yet chosen by measurement).",
+        "base. Default off: the paper's plain projector. On cued_pick (with --focus-frames) it is "
+        "what let the branch use the remembered cue: docs/results.md §4.",
     ),
     focus_frames: str = typer.Option(
         None,
