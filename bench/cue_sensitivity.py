@@ -69,8 +69,9 @@ def main() -> None:
             if (e, f) not in where or (e + 1, f) not in where:
                 continue
             pair = (where[(e, f)], where[(e + 1, f)])
+            batches = {i: loader.read_batch([(0, i)]) for i in pair}  # each sample read once
             for i, j in (pair, pair[::-1]):
-                mine, other = loader.read_batch([(0, i)]), loader.read_batch([(0, j)])
+                mine, other = batches[i], batches[j]
                 seed = 1000 * e + f
                 pred = chunk(mine, seed)
                 mask = ram["action_mask"][i]

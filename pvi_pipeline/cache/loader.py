@@ -274,9 +274,9 @@ class CacheLoader:
         if perm is None:
             rng = np.random.default_rng([self.seed, source, epoch])
             src = self.sources[source]
-            perm = (
-                src.order[rng.permutation(src.draws)] if src.order is not None else rng.permutation(src.size)
-            )
+            perm = rng.permutation(src.draws)  # without focus: draws == size, order is None
+            if src.order is not None:
+                perm = src.order[perm]
             self._perms[key] = perm
             while len(self._perms) > 2 * len(self.sources):
                 self._perms.popitem(last=False)
