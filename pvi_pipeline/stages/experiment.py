@@ -304,7 +304,7 @@ def _run_on_cluster(batch: list[Step], scheduler: str) -> None:
 def command(
     name: str = typer.Argument(
         ...,
-        help="Built-in study (injection, encoders, frames, stabilization, multitask, cue, quickstart) or a .json config.",
+        help=f"Built-in study ({', '.join(sorted(builtin_experiments()))}) or a .json config.",
     ),
     out: Path = typer.Option(
         Path("experiments_out"),
