@@ -52,28 +52,43 @@ def run_task(task: str, args, out: Path) -> list[dict]:
     for mode, flags in MODES.items():
         if mode not in args.modes:
             continue
-        run, ev = out / "runs" / f"{task}-{mode}", out / "evals" / f"{task}-{mode}"
+        run, ev = out / "runs" / f"{task}-{mode}", out / "evals" / f"{task}-{mode}{eval_suffix(args)}"
         train_s = cli("train", "--cache", str(cache), "--method", "base", "--out", str(run), *flags,
                       "--steps", str(args.steps), "--batch-size", str(args.batch_size), "--lr", str(args.lr),
                       "--checkpoint-every", str(args.steps), "--seed", "0", "--threads", str(args.threads),
                       *(["--resume"] if run.exists() else []))  # fmt: skip
         eval_s = cli("eval", "--run", str(run), "--task", task, "--episodes", str(args.rollouts),
-                     "--workers", str(args.workers), "--videos", "2", "--out", str(ev))  # fmt: skip
+                     "--workers", str(args.workers), "--videos", "2", "--out", str(ev),
+                     "--action-steps", str(args.action_steps),
+                     *(["--temporal-ensemble", str(args.temporal_ensemble)] if args.temporal_ensemble else []))  # fmt: skip
         k, n = success(ev, task)
         lo, hi = wilson_interval(k, n)
         rows.append({
             "task": task, "mode": mode, "successes": k, "rollouts": n, "wilson95": [lo, hi],
             "floor": chance_floor(task), "wall_s": {**wall, "train": train_s, "eval": eval_s},
-            "run": str(run), "eval": str(ev),
+            "run": str(run), "eval": str(ev), "exec": exec_label(args),
         })  # fmt: skip
     return rows
 
 
+def eval_suffix(args) -> str:
+    # The first tables were evaluated at 8 steps without averaging, into evals/TASK-MODE: another
+    # setting gets its own folder, so a re-run never mixes rollouts of two settings.
+    if args.action_steps == 8 and not args.temporal_ensemble:
+        return ""
+    return f"-a{args.action_steps}" + (f"-te{args.temporal_ensemble:g}" if args.temporal_ensemble else "")
+
+
+def exec_label(args) -> str:
+    te = f", ensembled (m={args.temporal_ensemble:g})" if args.temporal_ensemble else ""
+    return f"{args.action_steps} steps{te}"
+
+
 def table(rows: list[dict]) -> str:
     lines = [
-        "| task | policy | success | 95 % Wilson | chance floor (zero+random+jitter) | above floor | "
-        "wall s (demos / extract / train / eval) |",
-        "|---|---|---|---|---|---|---|",
+        "| task | policy | chunk execution | success | 95 % Wilson | chance floor (zero+random+jitter) | "
+        "above floor | wall s (demos / extract / train / eval) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lo, hi = r["wilson95"]
@@ -81,7 +96,7 @@ def table(rows: list[dict]) -> str:
         above = "n/a" if floor is None else ("yes" if lo > floor["wilson95_upper"] else "no")
         w = r["wall_s"]
         lines.append(
-            f"| {r['task']} | base, {r['mode']} | {r['successes']}/{r['rollouts']} "
+            f"| {r['task']} | base, {r['mode']} | {r.get('exec', '8 steps')} | {r['successes']}/{r['rollouts']} "
             f"({100 * r['successes'] / r['rollouts']:.0f} %) | [{100 * lo:.0f}, {100 * hi:.0f}] % | "
             f"{format_floor(floor)} | {above} | "
             f"{w['demos']:.0f} / {w['extract']:.0f} / {w['train']:.0f} / {w['eval']:.0f} |"
@@ -101,6 +116,12 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--rollouts", type=int, default=50)
     ap.add_argument("--workers", type=int, default=1, help="eval worker processes")
+    ap.add_argument("--action-steps", type=int, default=4, help="eval: actions executed per chunk")
+    ap.add_argument(
+        "--temporal-ensemble", type=float, default=0.01,
+        help="eval: ACT's averaging of overlapping chunks (0: off); 4 steps + 0.01 lifted every "
+        "policy it was tried on (docs/results.md)",
+    )  # fmt: skip
     ap.add_argument(
         "--threads", type=int, default=1,
         help="torch threads of train (1: a tiny head gains little from 2, and loses 10x+ when another job shares the cores)",

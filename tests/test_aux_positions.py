@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -345,6 +346,33 @@ def test_aux_positions_option_checks(demo_cache, base_run, tmp_path):
     from pvi_pipeline.training.session import prepare
 
     assert off.aux_positions is False and prepare(off).record.aux_grids == {}
+
+
+def test_train_command_defaults_to_positions_for_aux_methods(demo_cache, base_run, tmp_path, monkeypatch):
+    """`train` turns the code on for the aux methods (measured default), --plain-projector off."""
+    import typer
+    from typer.testing import CliRunner
+
+    from pvi_pipeline.stages.train import command
+    from pvi_pipeline.training import session
+
+    seen: list[TrainConfig] = []
+    done = SimpleNamespace(already_complete=True, step=0, checkpoint=SimpleNamespace(path=tmp_path))
+
+    def record_only(cfg, **kw):
+        seen.append(cfg)
+        return done
+
+    monkeypatch.setattr(session, "train", record_only)
+    app = typer.Typer()
+    app.command("train")(command)
+    app.command("noop")(lambda: None)
+    base = ["train", "--cache", str(demo_cache), "--init", str(base_run), "--out", str(tmp_path / "r")]
+    for extra in (["--method", "pvi"], ["--method", "pvi", "--plain-projector"], ["--method", "none"]):
+        res = CliRunner().invoke(app, [*base, *extra])
+        assert res.exit_code == 0, res.output
+    assert [c.aux_positions for c in seen] == [True, False, False]
+    assert "--plain-projector" in CliRunner().invoke(app, ["train", "--help"]).output
 
 
 def test_cache_without_token_layout_is_refused():

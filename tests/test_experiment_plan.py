@@ -84,12 +84,18 @@ def test_changed_task_records_new_demos_and_later_fields_keep_old_names(tmp_path
     run = next(r for r in cue.runs if r.name == "pvi-vjepa2")
     assert run.key_settings() == run.model_dump(mode="json", exclude={"aux_positions"})
     pos = run.model_copy(update={"aux_positions": True})
+    # unset, a run trains with train's default (on for the aux methods) and is keyed like `pos`
+    default = run.model_copy(update={"aux_positions": None})
+    assert default.positions and default.key_settings() == pos.key_settings()
+    none = next(r for r in cue.runs if r.name == "none")
+    assert none.aux_positions is None and not none.positions and "aux_positions" not in none.key_settings()
     ens = cue.eval  # the cue study ensembles its chunks
     unensembled = ens.model_copy(update={"temporal_ensemble": None})
     assert "temporal_ensemble" not in unensembled.key_settings() and ens.key() != unensembled.key()
     plan = plan_experiment(cue.model_copy(update={"runs": [run, pos], "eval": ens}), tmp_path)
     trains = [s for s in plan.steps if s.argv[0] == "train" and "--aux" in s.argv]
     assert ["--aux-positions" in s.argv for s in trains] == [False, True]
+    assert ["--plain-projector" in s.argv for s in trains] == [True, False]
     assert trains[0].output != trains[1].output
     evals = [s for s in plan.steps if s.argv[0] == "eval"]
     assert all(s.argv[s.argv.index("--temporal-ensemble") + 1] == "0.01" for s in evals)

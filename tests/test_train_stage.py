@@ -271,7 +271,7 @@ def test_resume_skips_a_truncated_checkpoint(demo_cache, tmp_path, capsys):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_resume_of_a_finished_run_says_so_and_changes_nothing(demo_cache, tmp_path):
+def test_resume_of_a_finished_run_says_so_and_changes_nothing(demo_cache, tmp_path, monkeypatch):
     import typer
     from typer.testing import CliRunner
 
@@ -300,6 +300,10 @@ def test_resume_of_a_finished_run_says_so_and_changes_nothing(demo_cache, tmp_pa
     # asking for more steps is a different run: refused, not silently extended
     with pytest.raises(UserError, match="steps: run 3 vs now 5"):
         train(_cfg(demo_cache, out, steps=5), resume=True, progress=False)
+    # the same cache given relative to the working directory is the same run
+    monkeypatch.chdir(Path(demo_cache).parent)
+    again = train(_cfg(Path(demo_cache).name, out, steps=3), resume=True, progress=False)
+    assert again.already_complete and again.step == 3
 
 
 # ---- slow: data parallel, learning --------------------------------------------------------

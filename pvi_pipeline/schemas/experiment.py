@@ -14,6 +14,8 @@ from typing import ClassVar
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from pvi_pipeline.schemas.run import AUX_METHODS
+
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
@@ -70,11 +72,25 @@ class RunConfig(_Strict):
     aux: list[str] = []
     zero_init: bool = True
     freeze_projector: bool = False
-    aux_positions: bool = False  # position-aware injection (`train --aux-positions`)
+    # Position-aware injection (`train --aux-positions`). None: train's default, on for the
+    # methods with an aux projector; false: the paper's plain projector.
+    aux_positions: bool | None = None
     # Overrides of the experiment's extract settings for this run alone (e.g. frames for the
     # `frames` study); a run with overrides gets its own cache (and its own base run).
     extract: dict = {}
-    later_fields: ClassVar[frozenset[str]] = frozenset({"aux_positions"})
+
+    @property
+    def positions(self) -> bool:
+        """The resolved aux_positions setting this run trains with."""
+        return self.method in AUX_METHODS if self.aux_positions is None else self.aux_positions
+
+    def key_settings(self, exclude: frozenset[str] = frozenset()) -> dict:
+        # Keyed by what the run trains with, and off stays out of the key: the runs keyed before
+        # the field existed (plain) and after (explicit true) keep their folders.
+        settings = super().key_settings(exclude | {"aux_positions"})
+        if self.positions:
+            settings["aux_positions"] = True
+        return settings
 
 
 class EvalConfig(_Strict):

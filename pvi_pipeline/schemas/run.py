@@ -91,7 +91,9 @@ class TrainConfig(_Strict):
         description="Position-aware injection: learned view / time-step / patch-row / patch-column "
         "embeddings added to each aux encoder's tokens before the (zero-init) projector, so the "
         "branch can tell where a token came from; off = the paper's plain projector. Only for "
-        "methods with an aux projector.",
+        "methods with an aux projector. The `train` command turns it on for them unless "
+        "--plain-projector; the schema default stays off, so records written before the field "
+        "existed read as the plain projector they were trained with.",
     )
     focus_frames: tuple[int, int] | None = Field(
         None,

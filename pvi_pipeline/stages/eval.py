@@ -56,7 +56,11 @@ def command(
         None, "--max-steps", help="Cap on env steps per rollout (default: the task's)."
     ),
     action_steps: int = typer.Option(
-        None, "--action-steps", help="Actions executed per predicted chunk (default 8)."
+        None,
+        "--action-steps",
+        help="Actions executed per predicted chunk (default 8). With --temporal-ensemble 0.01, 4 "
+        "lifted every trained policy it was measured on (transfer_cube low-dim 35 -> 44/50, "
+        "cued_pick 1 -> 19/50, the quickstart's 2 -> 5-6/12; docs/results.md).",
     ),
     sample_steps: int = typer.Option(4, "--sample-steps", help="Euler steps of the flow-matching sampler."),
     temporal_ensemble: float = typer.Option(

@@ -20,6 +20,7 @@ import typer
 
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas.experiment import ExperimentConfig, ExtractConfig, RunConfig
+from pvi_pipeline.schemas.run import AUX_METHODS
 
 
 def builtin_experiments() -> dict[str, Path]:
@@ -173,8 +174,8 @@ def plan_experiment(cfg: ExperimentConfig, root: Path, scheduler: str | None = N
             argv.append("--no-zero-init")
         if run_cfg.freeze_projector:
             argv.append("--freeze-projector")
-        if run_cfg.aux_positions:
-            argv.append("--aux-positions")
+        if run_cfg.method in AUX_METHODS:
+            argv.append("--aux-positions" if run_cfg.positions else "--plain-projector")
         plan.add(Step(f"train {run_cfg.name}", argv, run))
 
         ev = cfg.eval

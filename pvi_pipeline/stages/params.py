@@ -132,7 +132,8 @@ def command(
     aux_positions: bool = typer.Option(
         False,
         "--aux-positions",
-        help="Count the position-aware aux projector (train --aux-positions) in the paper's window "
+        help="Count the position-aware aux projector (train's default for the aux methods; the "
+        "paper's tables, printed without this flag, use its plain projector) in the paper's window "
         "(3 views x 8 frames), with a note of the exact extra parameters; `none` has no projector.",
     ),
 ) -> None:

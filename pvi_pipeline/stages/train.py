@@ -73,15 +73,16 @@ def command(
         False, "--freeze-projector", help="Ablation: freeze the aux projector."
     ),
     aux_positions: bool = typer.Option(
-        False,
-        "--aux-positions",
-        help="Position-aware injection (fine-tunes with an aux projector: pvi, concat, controlnet, "
-        "referencenet, controlvla): add learned view, time-step and patch row/column embeddings "
-        "to each aux encoder's tokens before the projector, so the branch knows where each token "
-        "came from (the DiT's cross-attention and V-JEPA2's RoPE tokens carry no position "
-        "otherwise). (V+T+H+W) x d_E parameters per encoder; the step-0 output still equals the "
-        "base. Default off: the paper's plain projector. On cued_pick (with --focus-frames) it is "
-        "what let the branch use the remembered cue: docs/results.md §4.",
+        None,
+        "--aux-positions/--plain-projector",
+        help="Position-aware injection, the default for the fine-tunes with an aux projector (pvi, "
+        "concat, controlnet, referencenet, controlvla): learned view, time-step and patch "
+        "row/column embeddings are added to each aux encoder's tokens before the projector, so the "
+        "branch knows where each token came from (the DiT's cross-attention and V-JEPA2's RoPE "
+        "tokens carry no position otherwise). (V+T+H+W) x d_E parameters per encoder; the step-0 "
+        "output still equals the base. --plain-projector: the paper's projector. Measured on "
+        "cued_pick: the position-aware branch chose the cued side in 82 % of 50 rollouts, the "
+        "plain one in 44 % (docs/results.md §4).",
     ),
     focus_frames: str = typer.Option(
         None,
@@ -111,7 +112,7 @@ def command(
     from pydantic import ValidationError
 
     from pvi_pipeline.errors import Preempted, options_error
-    from pvi_pipeline.schemas.run import TrainConfig, parse_frame_range
+    from pvi_pipeline.schemas.run import AUX_METHODS, TrainConfig, parse_frame_range
     from pvi_pipeline.training.session import train
 
     try:
@@ -133,7 +134,7 @@ def command(
             env_state=env_state,
             zero_init=not no_zero_init,
             freeze_projector=freeze_projector,
-            aux_positions=aux_positions,
+            aux_positions=method in AUX_METHODS if aux_positions is None else aux_positions,
             focus_frames=parse_frame_range(focus_frames) if focus_frames else None,
             focus_repeat=focus_repeat,
             dropout=dropout,

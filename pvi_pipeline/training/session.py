@@ -337,9 +337,17 @@ def check_run_dir(out: Path, resume: bool, overwrite: bool) -> None:
         )
 
 
+def _same_paths(settings: dict) -> dict:
+    # A cache or init given relative in one command and absolute in the other is the same run.
+    settings["caches"] = [str(Path(c).resolve()) for c in settings["caches"]]
+    if settings.get("init") is not None:
+        settings["init"] = str(Path(settings["init"]).resolve())
+    return settings
+
+
 def _check_train_config(out: Path, cfg: TrainConfig, stored: RunRecord) -> None:
-    a = stored.train.model_dump(mode="json")
-    b = cfg.model_dump(mode="json")
+    a = _same_paths(stored.train.model_dump(mode="json"))
+    b = _same_paths(cfg.model_dump(mode="json"))
     diff = [k for k in a if k not in _RESUME_FREE and a[k] != b.get(k)]
     if diff:
         details = ", ".join(f"{k}: run {a[k]!r} vs now {b.get(k)!r}" for k in diff)
