@@ -315,6 +315,11 @@ def test_train_with_positions_saves_and_load_run_reloads_bit_exactly(demo_cache,
     batch["aux"] = {"vjepa2": torch.randn(2, 48, record.aux_dims["vjepa2"])}
     noise = _fixed()[0]
     assert torch.equal(built.policy.sample(batch, noise=noise), run.policy.sample(batch, noise=noise))
+    # the report's parameter table counts the code: the branch row holds every trainable parameter
+    from pvi_pipeline.evaluation.report import run_param_breakdown
+
+    counted = run_param_breakdown(out)["total"]["trainable"]
+    assert counted == sum(p.numel() for _, p in built.trainable)
 
     # a record that claims positions but lost its grids is refused, not rebuilt plain
     broken = json.loads((out / "config.json").read_text())

@@ -265,6 +265,8 @@ def run_param_breakdown(run_dir: Path) -> dict:
         aux_params=aux_params,
         zero_init=train.get("zero_init", True),
         freeze_projector=train.get("freeze_projector", False),
+        # the position code is part of the branch's parameters (and trains under a frozen projector)
+        aux_grids=record.get("aux_grids") if train.get("aux_positions") else None,
     )
 
 
