@@ -89,6 +89,8 @@ def test_changed_task_records_new_demos_and_later_fields_keep_old_names(tmp_path
     assert default.positions and default.key_settings() == pos.key_settings()
     none = next(r for r in cue.runs if r.name == "none")
     assert none.aux_positions is None and not none.positions and "aux_positions" not in none.key_settings()
+    with pytest.raises(ValueError, match="aux_positions needs a method with an aux projector"):
+        type(none).model_validate(none.model_dump() | {"aux_positions": True})
     ens = cue.eval  # the cue study ensembles its chunks
     unensembled = ens.model_copy(update={"temporal_ensemble": None})
     assert "temporal_ensemble" not in unensembled.key_settings() and ens.key() != unensembled.key()

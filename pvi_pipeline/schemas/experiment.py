@@ -79,6 +79,15 @@ class RunConfig(_Strict):
     # `frames` study); a run with overrides gets its own cache (and its own base run).
     extract: dict = {}
 
+    @model_validator(mode="after")
+    def _positions_need_a_projector(self) -> RunConfig:
+        if self.aux_positions and self.method not in AUX_METHODS:
+            raise ValueError(
+                f"run {self.name!r}: aux_positions needs a method with an aux projector "
+                f"({', '.join(AUX_METHODS)}), not {self.method!r}"
+            )
+        return self
+
     @property
     def positions(self) -> bool:
         """The resolved aux_positions setting this run trains with."""
