@@ -96,7 +96,7 @@ def table(rows: list[dict]) -> str:
         above = "n/a" if floor is None else ("yes" if lo > floor["wilson95_upper"] else "no")
         w = r["wall_s"]
         lines.append(
-            f"| {r['task']} | base, {r['mode']} | {r.get('exec', '8 steps')} | {r['successes']}/{r['rollouts']} "
+            f"| {r['task']} | base, {r['mode']} | {r['exec']} | {r['successes']}/{r['rollouts']} "
             f"({100 * r['successes'] / r['rollouts']:.0f} %) | [{100 * lo:.0f}, {100 * hi:.0f}] % | "
             f"{format_floor(floor)} | {above} | "
             f"{w['demos']:.0f} / {w['extract']:.0f} / {w['train']:.0f} / {w['eval']:.0f} |"

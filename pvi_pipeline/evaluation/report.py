@@ -243,6 +243,8 @@ def run_param_breakdown(run_dir: Path) -> dict:
     from pvi_pipeline.evaluation.run_info import read_run_record
     from pvi_pipeline.models import ActionHeadConfig, FlowMatchingActionHead
     from pvi_pipeline.models.params import param_breakdown
+    from pvi_pipeline.schemas.run import RunRecord
+    from pvi_pipeline.training.factory import record_aux_grids
 
     record = read_run_record(run_dir)
     train = record.get("train", {})
@@ -266,7 +268,7 @@ def run_param_breakdown(run_dir: Path) -> dict:
         zero_init=train.get("zero_init", True),
         freeze_projector=train.get("freeze_projector", False),
         # the position code is part of the branch's parameters (and trains under a frozen projector)
-        aux_grids=record.get("aux_grids") if train.get("aux_positions") else None,
+        aux_grids=record_aux_grids(RunRecord.model_validate(record)),
     )
 
 

@@ -14,7 +14,7 @@ from typing import ClassVar
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from pvi_pipeline.schemas.run import AUX_METHODS
+from pvi_pipeline.schemas.run import AUX_METHODS, resolve_aux_positions
 
 
 class _Strict(BaseModel):
@@ -91,7 +91,7 @@ class RunConfig(_Strict):
     @property
     def positions(self) -> bool:
         """The resolved aux_positions setting this run trains with."""
-        return self.method in AUX_METHODS if self.aux_positions is None else self.aux_positions
+        return resolve_aux_positions(self.method, self.aux_positions)
 
     def key_settings(self, exclude: frozenset[str] = frozenset()) -> dict:
         # Keyed by what the run trains with, and off stays out of the key: the runs keyed before

@@ -28,6 +28,12 @@ Method = Literal["base", "none", "pvi", "concat", "controlnet", "referencenet", 
 AUX_METHODS = ("pvi", "concat", "controlnet", "referencenet", "controlvla")
 
 
+def resolve_aux_positions(method: str, aux_positions: bool | None) -> bool:
+    """`train`'s default when unset: position-aware for the methods with an aux projector
+    (measured on cued_pick, docs/results.md §4)."""
+    return method in AUX_METHODS if aux_positions is None else aux_positions
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 

@@ -112,7 +112,7 @@ def command(
     from pydantic import ValidationError
 
     from pvi_pipeline.errors import Preempted, options_error
-    from pvi_pipeline.schemas.run import AUX_METHODS, TrainConfig, parse_frame_range
+    from pvi_pipeline.schemas.run import TrainConfig, parse_frame_range, resolve_aux_positions
     from pvi_pipeline.training.session import train
 
     try:
@@ -134,7 +134,7 @@ def command(
             env_state=env_state,
             zero_init=not no_zero_init,
             freeze_projector=freeze_projector,
-            aux_positions=method in AUX_METHODS if aux_positions is None else aux_positions,
+            aux_positions=resolve_aux_positions(method, aux_positions),
             focus_frames=parse_frame_range(focus_frames) if focus_frames else None,
             focus_repeat=focus_repeat,
             dropout=dropout,
