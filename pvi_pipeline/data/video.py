@@ -66,7 +66,9 @@ def _encoder_options(spec: VideoSpec) -> dict[str, str]:
     opts: dict[str, str] = {}
     if spec.codec in ("libx264", "libx265"):
         # bframes=0: pts order == decode order, so the stream never needs reordering delay.
-        opts = {"crf": str(spec.crf), "preset": spec.preset, "bf": "0"}
+        # threads=1: the threaded encoder's bytes varied between runs (tests/test_data_packed.py
+        # resume-equals-uninterrupted failed on one mp4), and a resumed store must equal a clean one.
+        opts = {"crf": str(spec.crf), "preset": spec.preset, "bf": "0", "threads": "1"}
     elif spec.codec == "libsvtav1":
         opts = {"crf": str(spec.crf), "preset": "12"}
     opts.update(spec.options)
