@@ -60,7 +60,7 @@ def run_task(task: str, args, out: Path) -> list[dict]:
         eval_s = cli("eval", "--run", str(run), "--task", task, "--episodes", str(args.rollouts),
                      "--workers", str(args.workers), "--videos", "2", "--out", str(ev),
                      "--action-steps", str(args.action_steps),
-                     *(["--temporal-ensemble", str(args.temporal_ensemble)] if args.temporal_ensemble else []))  # fmt: skip
+                     "--temporal-ensemble", str(args.temporal_ensemble) if args.temporal_ensemble else "off")  # fmt: skip
         k, n = success(ev, task)
         lo, hi = wilson_interval(k, n)
         rows.append({

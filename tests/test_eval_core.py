@@ -8,7 +8,7 @@ import pytest
 
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.evaluation import rollouts as rio
-from pvi_pipeline.evaluation.config import EvalConfig, save_or_check_config
+from pvi_pipeline.evaluation.config import EvalConfig, resolve_execution, save_or_check_config
 from pvi_pipeline.evaluation.eval_info import build_eval_info
 from pvi_pipeline.evaluation.seeds import EVAL_SEED_BASE, check_disjoint, demo_seeds_of_dataset, rollout_seeds
 from pvi_pipeline.evaluation.wilson import wilson_interval
@@ -149,8 +149,11 @@ def test_config_validation_and_resume_guard(tmp_path):
     # Execution-only settings may change on resume (more episodes, more workers) ...
     save_or_check_config(cfg.model_copy(update={"workers": 2, "episodes": 5}), {"label": "zero"})
     # ... settings that change results may not.
-    with pytest.raises(UserError, match="seed"):
+    with pytest.raises(UserError, match="seed.*use another --out"):
         save_or_check_config(cfg.model_copy(update={"seed": 1}), {"label": "zero"})
+    # A folder evaluated under another chunk execution names the flags that continue it.
+    with pytest.raises(UserError, match="pass --action-steps 8 --temporal-ensemble off"):
+        save_or_check_config(cfg.model_copy(update={"action_steps": 4}), {"label": "zero"})
 
 
 def test_cli_task_forms_and_option_errors(tmp_path):
@@ -167,10 +170,10 @@ def test_cli_task_forms_and_option_errors(tmp_path):
             "--episodes", "1", "--max-steps", "2", "--videos", "0", "--out", str(out)]  # fmt: skip
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 0, res.output
-    assert json.loads((out / "eval_config.json").read_text())["config"]["tasks"] == [
-        "press_button",
-        "transfer_cube",
-    ]
+    saved = json.loads((out / "eval_config.json").read_text())["config"]
+    assert saved["tasks"] == ["press_button", "transfer_cube"]
+    # A sanity policy executes chunks as predicted: the setting its chance floor was measured at.
+    assert (saved["action_steps"], saved["temporal_ensemble"]) == (8, None)
 
     res = CliRunner().invoke(
         app, ["eval", "--policy", "zero", "--run", "r", "--task", "press_button", "--out", "x"]
@@ -192,3 +195,29 @@ def test_start_of_run_summary_names_seeds_floor_and_work(tmp_path):
     for task in cfg.tasks:
         assert f"{task} {format_floor(chance_floor(task))}" in text
     assert "3 to run, 7 already done" in text and "sanity policy jitter" in text
+
+
+def test_execution_defaults_ensemble_a_run_and_nothing_else():
+    # A run evaluated in-process gets ACT's averaging with 4-step chunks (the measured best) ...
+    assert resolve_execution(ensembles=True, action_steps=None, temporal_ensemble=None) == (4, 0.01)
+    assert resolve_execution(ensembles=True, action_steps=1, temporal_ensemble="0") == (1, 0.0)
+    # ... 'off' executes chunks as predicted, 8 of them unless told otherwise ...
+    assert resolve_execution(ensembles=True, action_steps=None, temporal_ensemble="OFF") == (8, None)
+    assert resolve_execution(ensembles=True, action_steps=16, temporal_ensemble="off") == (16, None)
+    # ... and sanity policies / a server cannot average, so they keep 8 steps.
+    assert resolve_execution(ensembles=False, action_steps=None, temporal_ensemble=None) == (8, None)
+    with pytest.raises(UserError, match="--temporal-ensemble 'fast'.*'off'"):
+        resolve_execution(ensembles=True, action_steps=None, temporal_ensemble="fast")
+
+
+def test_eval_refuses_ensembling_a_sanity_policy(tmp_path):
+    from typer.testing import CliRunner
+
+    from pvi_pipeline.cli import app
+
+    args = ["eval", "--policy", "zero", "--task", "press_button", "--temporal-ensemble", "0.01",
+            "--out", str(tmp_path / "ev")]  # fmt: skip
+    res = CliRunner().invoke(app, args)
+    assert isinstance(res.exception, UserError)
+    assert "--temporal-ensemble applies to a run evaluated in-process" in str(res.exception)
+    assert not (tmp_path / "ev").exists()

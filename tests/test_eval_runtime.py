@@ -216,3 +216,19 @@ def test_temporal_ensemble_averages_the_overlapping_chunks_oldest_first(runs):
     assert not np.allclose(action, c4[1])  # it is not just the newest chunk's action
     with pytest.raises(UserError, match=">= 0"):
         RunPolicy.from_run(base, action_steps=4, ensemble=-1.0)
+
+
+@pytest.mark.parametrize("flags,expected", [([], (4, 0.01)), (["--temporal-ensemble", "off"], (8, None))])
+def test_eval_cli_ensembles_a_run_by_default(runs, tmp_path, flags, expected):
+    from typer.testing import CliRunner
+
+    from pvi_pipeline.cli import app
+
+    _, base, _ = runs
+    out = tmp_path / "ev"
+    args = ["eval", "--run", str(base), "--task", "transfer_cube", "--episodes", "1", "--seed", "10",
+            "--max-steps", "6", "--videos", "0", "--out", str(out), *flags]  # fmt: skip
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    saved = json.loads((out / "eval_config.json").read_text())["config"]
+    assert (saved["action_steps"], saved["temporal_ensemble"]) == expected

@@ -13,9 +13,15 @@ from pvi_pipeline.errors import UserError
 
 EVAL_CONFIG_FILE = "eval_config.json"
 
-# Measured sweep (docs/benchmarks.md, bench/bench_eval.py): executing 8 of the 16 predicted
-# actions before re-planning halves policy calls against 4 while keeping closed-loop feedback.
+# Executing chunks as predicted (sanity policies, --server, `--temporal-ensemble off`): 8 of the
+# 16 actions beat 4 on the same heads (28/30 vs 23/30, 35 vs 27/50; docs/results.md §2-3) and
+# halve the policy calls.
 DEFAULT_ACTION_STEPS = 8
+# A run evaluated in-process: ACT's averaging of overlapping chunks, re-planning every 4 steps.
+# It lifted every trained policy it was measured on (press_button low-dim 43 -> 48/50,
+# transfer_cube 35 -> 44/50, cued_pick 1 -> 19/50; docs/results.md).
+ENSEMBLE_ACTION_STEPS = 4
+DEFAULT_TEMPORAL_ENSEMBLE = 0.01
 
 # Fields that only change how the work is run, not its results: they may differ on resume.
 # `server` too: a served run gives the actions an in-process one gives (tests/test_serve.py).
@@ -79,6 +85,31 @@ class EvalConfig(BaseModel):
         return Path(self.run).name if self.policy == "run" else self.policy
 
 
+def resolve_execution(
+    *, ensembles: bool, action_steps: int | None, temporal_ensemble: str | None
+) -> tuple[int, float | None]:
+    """(actions per chunk, ensemble weight decay m or None) from `eval`'s options.
+
+    `ensembles`: the policy is a run evaluated in-process (only it can average chunks). Unset
+    options take the measured defaults: 4 ensembled steps for such a run, else 8 as predicted.
+    `temporal_ensemble` is a decay m (e.g. "0.01") or "off".
+    """
+    if temporal_ensemble is None:
+        m = DEFAULT_TEMPORAL_ENSEMBLE if ensembles else None
+    elif temporal_ensemble.strip().lower() == "off":
+        m = None
+    else:
+        try:
+            m = float(temporal_ensemble)
+        except ValueError:
+            raise UserError(
+                f"--temporal-ensemble {temporal_ensemble!r}: give a weight decay m >= 0 (ACT: 0.01) or 'off'"
+            ) from None
+    if action_steps is None:
+        action_steps = ENSEMBLE_ACTION_STEPS if m is not None else DEFAULT_ACTION_STEPS
+    return action_steps, m
+
+
 def save_or_check_config(cfg: EvalConfig, extra: dict) -> None:
     """Write `<out>/eval_config.json`, or check that an existing one describes the same eval.
 
@@ -97,7 +128,14 @@ def save_or_check_config(cfg: EvalConfig, extra: dict) -> None:
         )
         if diff:
             changes = ", ".join(f"{k}: {old_cfg.get(k)!r} -> {new['config'].get(k)!r}" for k in diff)
-            raise UserError(f"{path}: this folder holds a different eval ({changes}); use another --out")
+            hint = "use another --out"
+            if set(diff) <= {"action_steps", "temporal_ensemble"}:  # e.g. made before the default changed
+                te = old_cfg.get("temporal_ensemble")
+                hint = (
+                    f"to continue it pass --action-steps {old_cfg.get('action_steps')} --temporal-ensemble "
+                    f"{'off' if te is None else te}, or use another --out"
+                )
+            raise UserError(f"{path}: this folder holds a different eval ({changes}); {hint}")
         was, now = old.get("checkpoint"), new.get("checkpoint")
         if was and was != now:  # the run trained on (or was replaced) since these rollouts
             raise UserError(

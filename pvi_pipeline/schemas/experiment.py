@@ -107,10 +107,10 @@ class EvalConfig(_Strict):
     episodes: int = Field(10, ge=1)
     seed: int = 100_000
     workers: int = 1
-    action_steps: int | None = None
+    action_steps: int | None = None  # None: 8 (the studies' setting before `eval` ensembled)
     max_steps: int | None = None  # cap on env steps per rollout (default: the task's own)
     videos: int = 2
-    temporal_ensemble: float | None = None  # `eval --temporal-ensemble M` (ACT chunk averaging)
+    temporal_ensemble: float | None = None  # `eval --temporal-ensemble M`; None: off
     later_fields: ClassVar[frozenset[str]] = frozenset({"temporal_ensemble"})
 
 

@@ -58,16 +58,18 @@ def command(
     action_steps: int = typer.Option(
         None,
         "--action-steps",
-        help="Actions executed per predicted chunk (default 8). With --temporal-ensemble 0.01, 4 "
-        "lifted every trained policy it was measured on (transfer_cube low-dim 35 -> 44/50, "
-        "cued_pick 1 -> 19/50, the quickstart's 2 -> 5-6/12; docs/results.md).",
+        help="Actions executed per predicted chunk (default: 4 with temporal ensembling, else 8).",
     ),
     sample_steps: int = typer.Option(4, "--sample-steps", help="Euler steps of the flow-matching sampler."),
-    temporal_ensemble: float = typer.Option(
+    temporal_ensemble: str = typer.Option(
         None,
         "--temporal-ensemble",
-        help="ACT temporal ensembling with weight decay m (ACT: 0.01): each executed action averages "
-        "every overlapping chunk's prediction; plan every step with --action-steps 1.",
+        metavar="M|off",
+        help="ACT temporal ensembling with weight decay m: each executed action averages every "
+        "overlapping chunk's prediction. Default for a run evaluated in-process: 0.01 with 4 "
+        "actions per chunk, which lifted every trained policy it was measured on (press_button "
+        "low-dim 43 -> 48/50, transfer_cube 35 -> 44/50, cued_pick 1 -> 19/50; docs/results.md). "
+        "'off' executes chunks as predicted (8 steps), as sanity policies and --server always do.",
     ),
     videos: int = typer.Option(2, "--videos", help="Record mp4s of the first N rollouts of each task."),
     image_size: str = typer.Option(
@@ -86,7 +88,7 @@ def command(
     """Evaluate a run (or the expert / zero / random / jitter sanity policy) in closed loop."""
     from pydantic import ValidationError
 
-    from pvi_pipeline.evaluation.config import DEFAULT_ACTION_STEPS, EvalConfig
+    from pvi_pipeline.evaluation.config import EvalConfig, resolve_execution
     from pvi_pipeline.evaluation.runner import run_eval
     from pvi_pipeline.stages.demos import resolve_tasks
 
@@ -94,6 +96,9 @@ def command(
         from pvi_pipeline.serve.client import fetch_metadata
 
         run = Path(fetch_metadata(server)["run_dir"])
+    action_steps, temporal_ensemble = resolve_execution(
+        ensembles=not policy and not server, action_steps=action_steps, temporal_ensemble=temporal_ensemble
+    )
     try:
         cfg = EvalConfig(
             out=str(out),
@@ -105,7 +110,7 @@ def command(
             workers=workers,
             scheduler=scheduler,
             max_steps=max_steps,
-            action_steps=action_steps or DEFAULT_ACTION_STEPS,
+            action_steps=action_steps,
             sample_steps=sample_steps,
             temporal_ensemble=temporal_ensemble,
             videos=videos,

@@ -19,6 +19,7 @@ from pathlib import Path
 import typer
 
 from pvi_pipeline.errors import UserError
+from pvi_pipeline.evaluation.config import DEFAULT_ACTION_STEPS
 from pvi_pipeline.schemas.experiment import ExperimentConfig, ExtractConfig, RunConfig
 from pvi_pipeline.schemas.run import AUX_METHODS
 
@@ -198,12 +199,12 @@ def plan_experiment(cfg: ExperimentConfig, root: Path, scheduler: str | None = N
             str(out),
             *sched,
         ]
-        if ev.action_steps:
-            eargv += ["--action-steps", str(ev.action_steps)]
+        # Unset execution fields mean what they meant when the earlier studies were keyed (8
+        # steps as predicted), not `eval`'s later default: their folders resume unchanged.
+        te = "off" if ev.temporal_ensemble is None else str(ev.temporal_ensemble)
+        eargv += ["--action-steps", str(ev.action_steps or DEFAULT_ACTION_STEPS), "--temporal-ensemble", te]
         if ev.max_steps:
             eargv += ["--max-steps", str(ev.max_steps)]
-        if ev.temporal_ensemble is not None:
-            eargv += ["--temporal-ensemble", str(ev.temporal_ensemble)]
         plan.evals[run_cfg.name] = plan.add(Step(f"eval {run_cfg.name}", eargv, out))
 
     # The report labels each column by its folder name: link the evals under the run names.
