@@ -84,6 +84,15 @@ def exec_label(args) -> str:
     return f"{args.action_steps} steps{te}"
 
 
+def merge_rows(path: Path, rows: list[dict]) -> list[dict]:
+    """The rows of earlier invocations on the same --out, with this one's replacing any of the
+    same task, mode and chunk execution (an eval at 8 steps and one ensembled both stay)."""
+    key = lambda r: (r["task"], r["mode"], r.get("exec", "8 steps"))  # noqa: E731
+    new = {key(r) for r in rows}
+    old = json.loads(path.read_text())["rows"] if path.is_file() else []
+    return [r for r in old if key(r) not in new] + rows
+
+
 def table(rows: list[dict]) -> str:
     lines = [
         "| task | policy | chunk execution | success | 95 % Wilson | chance floor (zero+random+jitter) | "
@@ -129,8 +138,10 @@ def main() -> None:
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     rows = [row for task in args.tasks.split(",") for row in run_task(task, args, args.out)]
-    (args.out / "competence.json").write_text(json.dumps({"args": vars(args) | {"out": str(args.out)},
-                                                          "rows": rows}, indent=2))  # fmt: skip
+    for row in rows:
+        row["args"] = vars(args) | {"out": str(args.out)}
+    rows = merge_rows(args.out / "competence.json", rows)
+    (args.out / "competence.json").write_text(json.dumps({"rows": rows}, indent=2))
     md = table(rows)
     (args.out / "competence.md").write_text(md + "\n")
     print(md)
