@@ -101,6 +101,12 @@ def test_changed_task_records_new_demos_and_later_fields_keep_old_names(tmp_path
     assert trains[0].output != trains[1].output
     evals = [s for s in plan.steps if s.argv[0] == "eval"]
     assert all(s.argv[s.argv.index("--temporal-ensemble") + 1] == "0.01" for s in evals)
+    # An eval block without execution fields keeps the setting its folders were keyed with (8
+    # steps as predicted), not `eval`'s later default, so earlier studies resume unchanged.
+    plan = plan_experiment(cue.model_copy(update={"runs": [run], "eval": unensembled.model_copy(
+        update={"action_steps": None})}), tmp_path)  # fmt: skip
+    (ev,) = [s for s in plan.steps if s.argv[0] == "eval"]
+    assert ev.argv[ev.argv.index("--action-steps") + 1 :][:3] == ["8", "--temporal-ensemble", "off"]
 
 
 def test_finetune_focus_reaches_train_and_its_key(tmp_path: Path):
