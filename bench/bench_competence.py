@@ -21,6 +21,7 @@ import sys
 import time
 from pathlib import Path
 
+from pvi_pipeline.evaluation.config import DEFAULT_TEMPORAL_ENSEMBLE, ENSEMBLE_ACTION_STEPS
 from pvi_pipeline.evaluation.wilson import wilson_interval
 from pvi_pipeline.sim.floors import chance_floor, format_floor
 
@@ -87,9 +88,11 @@ def exec_label(args) -> str:
 def merge_rows(path: Path, rows: list[dict]) -> list[dict]:
     """The rows of earlier invocations on the same --out, with this one's replacing any of the
     same task, mode and chunk execution (an eval at 8 steps and one ensembled both stay)."""
-    key = lambda r: (r["task"], r["mode"], r.get("exec", "8 steps"))  # noqa: E731
-    new = {key(r) for r in rows}
     old = json.loads(path.read_text())["rows"] if path.is_file() else []
+    for r in old:  # rows written before the column existed were all evaluated at 8 steps
+        r.setdefault("exec", "8 steps")
+    key = lambda r: (r["task"], r["mode"], r["exec"])  # noqa: E731
+    new = {key(r) for r in rows}
     return [r for r in old if key(r) not in new] + rows
 
 
@@ -125,9 +128,11 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--rollouts", type=int, default=50)
     ap.add_argument("--workers", type=int, default=1, help="eval worker processes")
-    ap.add_argument("--action-steps", type=int, default=4, help="eval: actions executed per chunk")
     ap.add_argument(
-        "--temporal-ensemble", type=float, default=0.01,
+        "--action-steps", type=int, default=ENSEMBLE_ACTION_STEPS, help="eval: actions executed per chunk"
+    )
+    ap.add_argument(
+        "--temporal-ensemble", type=float, default=DEFAULT_TEMPORAL_ENSEMBLE,
         help="eval: ACT's averaging of overlapping chunks (0: off); 4 steps + 0.01 lifted every "
         "policy it was tried on (docs/results.md)",
     )  # fmt: skip
