@@ -124,3 +124,21 @@ def test_finetune_focus_reaches_train_and_its_key(tmp_path: Path):
     for step in tunes:
         i = step.argv.index("--focus-frames")
         assert step.argv[i + 1 : i + 4] == ["84:112", "--focus-repeat", "8"]
+
+
+def test_a_run_seed_reaches_train_and_shares_the_folder_of_that_finetune_seed(tmp_path: Path):
+    cue = load_experiment("cue")
+    row = cue.runs[0]
+    seeded = cue.model_copy(update={"runs": [row, row.model_copy(update={"name": "seed1", "seed": 1})]})
+    plan = plan_experiment(seeded, tmp_path)
+    trains = {s.title: s for s in plan.steps if s.argv[0] == "train"}
+    seed_of = lambda step: step.argv[step.argv.index("--seed") + 1]  # noqa: E731
+    assert seed_of(trains[f"train {row.name}"]) == "0"
+    assert seed_of(trains["train seed1"]) == "1"
+    # The same run as an experiment whose fine-tunes all use seed 1: it resumes, not retrains.
+    finetune1 = cue.finetune.model_copy(update={"seed": 1})
+    other = plan_experiment(cue.model_copy(update={"finetune": finetune1, "runs": [row]}), tmp_path)
+    assert (
+        trains["train seed1"].output == next(s for s in other.steps if s.title == f"train {row.name}").output
+    )
+    assert trains["train seed1"].output != trains[f"train {row.name}"].output

@@ -78,6 +78,8 @@ class RunConfig(_Strict):
     # Overrides of the experiment's extract settings for this run alone (e.g. frames for the
     # `frames` study); a run with overrides gets its own cache (and its own base run).
     extract: dict = {}
+    # The fine-tune seed of this run alone (a second seed of a row); None: the experiment's.
+    seed: int | None = None
 
     @model_validator(mode="after")
     def _positions_need_a_projector(self) -> RunConfig:
@@ -135,6 +137,9 @@ class ExperimentConfig(_Strict):
 
     def extract_for(self, run: RunConfig) -> ExtractConfig:
         return self.extract.model_copy(update=run.extract) if run.extract else self.extract
+
+    def finetune_for(self, run: RunConfig) -> TrainConfig:
+        return self.finetune if run.seed is None else self.finetune.model_copy(update={"seed": run.seed})
 
     @classmethod
     def load(cls, path: Path) -> ExperimentConfig:

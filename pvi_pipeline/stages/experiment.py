@@ -157,7 +157,8 @@ def plan_experiment(cfg: ExperimentConfig, root: Path, scheduler: str | None = N
     base = base_for(cache_for(cfg.extract))
     for run_cfg in cfg.runs:
         cache = cache_for(cfg.extract_for(run_cfg))
-        run = root / "runs" / f"{run_cfg.method}-{_hash(str(base), cfg.finetune.key(), _run_key(run_cfg))}"
+        finetune = cfg.finetune_for(run_cfg)
+        run = root / "runs" / f"{run_cfg.method}-{_hash(str(base), finetune.key(), _run_key(run_cfg))}"
         argv = [
             "train",
             "--cache",
@@ -168,7 +169,7 @@ def plan_experiment(cfg: ExperimentConfig, root: Path, scheduler: str | None = N
             str(base),
             "--out",
             str(run),
-            *train_flags(cfg.finetune),
+            *train_flags(finetune),
         ]
         argv += [a for x in run_cfg.aux for a in ("--aux", x)]
         if not run_cfg.zero_init:
@@ -231,7 +232,9 @@ def _demos_key(demos) -> str:
 
 
 def _run_key(run: RunConfig) -> str:
-    return json.dumps(run.key_settings(exclude=frozenset({"name"})), sort_keys=True)
+    # A run's seed is keyed through its fine-tune settings: a row with seed 1 is the run an
+    # experiment with finetune.seed 1 trains, and shares its folder.
+    return json.dumps(run.key_settings(exclude=frozenset({"name", "seed"})), sort_keys=True)
 
 
 def _link_evals(plan: Plan, exp_dir: Path) -> None:
