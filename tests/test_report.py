@@ -158,16 +158,20 @@ def test_loss_chart_continues_fine_tunes_after_their_base_and_labels_its_log_axi
     assert "0.01" in labels and "0.1" in labels
 
 
-def test_memory_task_rows_show_the_current_frame_ceiling(tmp_path):
-    from pvi_pipeline.sim import get_task
-
-    for name in ("zero", "jitter"):
+def _eval_cued_pick(root, policies, episodes):
+    for name in policies:
         run_eval(
             EvalConfig(
-                out=str(tmp_path / name), tasks=["cued_pick"], policy=name, episodes=1, videos=0,
+                out=str(root / name), tasks=["cued_pick"], policy=name, episodes=episodes, videos=0,
                 image_size=(48, 64), progress=False,
             )
         )  # fmt: skip
+
+
+def test_memory_task_rows_show_the_current_frame_ceiling(tmp_path):
+    from pvi_pipeline.sim import get_task
+
+    _eval_cued_pick(tmp_path, ("zero", "jitter"), episodes=1)
     text = build_report([tmp_path / "zero", tmp_path / "jitter"], tmp_path / "report").read_text()
     assert "| Task | zero | jitter | chance floor | current-frame ceiling |" in text
     row = next(line for line in text.splitlines() if line.startswith("| `cued_pick`"))
@@ -180,3 +184,25 @@ def test_memory_task_rows_show_the_current_frame_ceiling(tmp_path):
     info = json.loads((tmp_path / "zero" / "eval_info.json").read_text())
     assert info["per_task"][0]["metrics"]["outcome_rates"]["chose_cued_side"]["of"] == 1
     assert info["per_episode"][0]["outcome"]["went_for"] is None
+
+
+def test_outcomes_split_success_by_choice_and_count_the_cue_against_the_cube(tmp_path):
+    """The expert goes for the cued cube and lifts it; a zero policy goes for none: the report
+    shows success among the rollouts that chose the cued side, and each cue/cube combination."""
+    _eval_cued_pick(tmp_path, ("expert", "zero"), episodes=2)
+    text = build_report([tmp_path / "expert", tmp_path / "zero"], tmp_path / "report").read_text()
+    given = next(line for line in text.splitlines() if line.startswith("| `cued_pick` | success where"))
+    assert given == "| `cued_pick` | success where chose_cued_side | 100.0 [34–100] (2/2) | – | – |"
+    for name, went_for in (("expert", None), ("zero", "none")):
+        cues = [
+            e["outcome"]["cue"]
+            for e in json.loads((tmp_path / name / "eval_info.json").read_text())["per_episode"]
+        ]
+        line = next(line for line in text.splitlines() if line.startswith(f"- {name}, `cued_pick`: "))
+        parts = line.split(": ", 1)[1].split("; ")
+        assert sum(int(p.rsplit("×", 1)[1]) for p in parts) == 2
+        for cue in cues:
+            assert any(p.startswith(f"cue={cue} went_for={went_for or cue} ") for p in parts), line
+    saved = json.loads((tmp_path / "report" / "report.json").read_text())
+    assert saved["expert"]["success_where"]["cued_pick"]["chose_cued_side"] == {"successes": 2, "n": 2}
+    assert saved["zero"]["success_where"]["cued_pick"]["chose_cued_side"] == {"successes": 0, "n": 0}

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -55,6 +56,11 @@ class EvalSummary:
     tasks: dict[str, TaskResult] = field(default_factory=dict)
     # task -> the eval_info `outcome_rates` of its rollouts (tasks with boolean outcomes only)
     outcomes: dict[str, dict] = field(default_factory=dict)
+    # task -> boolean outcome -> (successes, rollouts) among the rollouts where it is true: e.g.
+    # how many of the rollouts that went for the cued cube lifted it (grasp apart from memory)
+    success_given: dict[str, dict[str, tuple[int, int]]] = field(default_factory=dict)
+    # task -> "cue=left went_for=right" -> rollouts: the combinations of its text outcomes
+    outcome_counts: dict[str, dict[str, int]] = field(default_factory=dict)
 
     @property
     def average(self) -> float:
@@ -75,15 +81,40 @@ def load_eval_dir(path: str | Path) -> EvalSummary:
         res.successes += int(r["success"])
         res.n += 1
     run = saved.get("run") or saved.get("config", {}).get("run")
-    per_task = {t: [parse_outcome(r) for r in rows if r["task"] == t and r.get("outcome")] for t in tasks}
+    per_task = {
+        t: [(parse_outcome(r), bool(r["success"])) for r in rows if r["task"] == t and r.get("outcome")]
+        for t in tasks
+    }
+    outcomes = {t: rates for t, pairs in per_task.items() if (rates := outcome_rates([o for o, _ in pairs]))}
     return EvalSummary(
         label=path.name,
         path=path,
         method=saved.get("method", "?"),
         run=Path(run) if run else None,
         tasks=tasks,
-        outcomes={t: rates for t, o in per_task.items() if (rates := outcome_rates(o))},
+        outcomes=outcomes,
+        success_given={
+            t: {key: _success_where(per_task[t], key) for key in rates} for t, rates in outcomes.items()
+        },
+        outcome_counts={
+            t: counts for t, pairs in per_task.items() if (counts := _text_outcome_counts(pairs))
+        },
     )
+
+
+def _success_where(pairs: list[tuple[dict, bool]], key: str) -> tuple[int, int]:
+    chosen = [success for outcome, success in pairs if outcome[key]]
+    return sum(chosen), len(chosen)
+
+
+def _text_outcome_counts(pairs: list[tuple[dict, bool]]) -> dict[str, int]:
+    """Rollouts per combination of the non-boolean outcomes (None reads "none"), most common first."""
+    combos = Counter(
+        " ".join(f"{k}={'none' if v is None else v}" for k, v in outcome.items() if not isinstance(v, bool))
+        for outcome, _ in pairs
+    )
+    combos.pop("", None)
+    return dict(sorted(combos.items(), key=lambda kv: (-kv[1], kv[0])))
 
 
 def outcome_table(evals: list[EvalSummary]) -> str | None:
@@ -108,7 +139,22 @@ def outcome_table(evals: list[EvalSummary]) -> str | None:
         ceiling = current_frame_ceiling(task)
         cells.append("–" if ceiling is None else f"{100 * ceiling:.0f}")
         lines.append(f"| `{task}` | {key} | " + " | ".join(cells) + " |")
+        given = []
+        for e in evals:
+            k, n = e.success_given.get(task, {}).get(key, (0, 0))
+            lo, hi = wilson_interval(k, n)
+            given.append("–" if n == 0 else f"{100 * k / n:.1f} [{100 * lo:.0f}–{100 * hi:.0f}] ({k}/{n})")
+        lines.append(f"| `{task}` | success where {key} | " + " | ".join(given) + " | – |")
     return "\n".join(lines)
+
+
+def outcome_counts_lines(evals: list[EvalSummary]) -> list[str]:
+    """One bullet per (eval, task) with the rollouts per combination of text outcomes."""
+    return [
+        f"- {e.label}, `{task}`: " + "; ".join(f"{combo} ×{n}" for combo, n in counts.items())
+        for e in evals
+        for task, counts in e.outcome_counts.items()
+    ]
 
 
 def _fmt_pc(x: float) -> str:
@@ -379,10 +425,22 @@ def _outcome_section(evals: list[EvalSummary]) -> list[str]:
         "## Task outcomes beside success",
         "",
         "What the tasks record about each rollout beside success (e.g. `chose_cued_side`: the policy "
-        "went for the cued cube first, memory apart from grasping), % with Wilson 95 % intervals.",
+        "went for the cued cube first, memory apart from grasping), % with Wilson 95 % intervals; "
+        "`success where X`: success among the rollouts where X holds (of those that went for the cued cube, "
+        "how many lifted it).",
         "",
         table,
         "",
+        *(
+            [
+                "Rollouts per combination of the text outcomes (e.g. the cue and the cube gone for):",
+                "",
+                *counts,
+                "",
+            ]
+            if (counts := outcome_counts_lines(evals))
+            else []
+        ),
     ]
 
 
@@ -453,6 +511,11 @@ def build_report(eval_dirs: list[str | Path], out: str | Path, baseline: str | N
                         for t, r in e.tasks.items()
                     },
                     "outcome_rates": e.outcomes,
+                    "success_where": {
+                        t: {key: {"successes": k, "n": n} for key, (k, n) in given.items()}
+                        for t, given in e.success_given.items()
+                    },
+                    "outcome_counts": e.outcome_counts,
                 }
                 for e in evals
             },
