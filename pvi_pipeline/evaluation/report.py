@@ -351,9 +351,9 @@ def plot_success(evals: list[EvalSummary], path: Path) -> Path:
     )
     ax.set_ylim(0, 105)
     ax.set_ylabel("success (%)  [Wilson 95% CI]")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    # Beside the axes, not over the bars: a study with many runs has bars up to its top.
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return path
 
