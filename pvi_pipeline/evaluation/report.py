@@ -85,7 +85,8 @@ def load_eval_dir(path: str | Path) -> EvalSummary:
         t: [(parse_outcome(r), bool(r["success"])) for r in rows if r["task"] == t and r.get("outcome")]
         for t in tasks
     }
-    outcomes = {t: rates for t, pairs in per_task.items() if (rates := outcome_rates([o for o, _ in pairs]))}
+    outcomes_of = {t: [o for o, _ in pairs] for t, pairs in per_task.items()}
+    outcomes = {t: rates for t, o in outcomes_of.items() if (rates := outcome_rates(o))}
     return EvalSummary(
         label=path.name,
         path=path,
@@ -96,9 +97,7 @@ def load_eval_dir(path: str | Path) -> EvalSummary:
         success_given={
             t: {key: _success_where(per_task[t], key) for key in rates} for t, rates in outcomes.items()
         },
-        outcome_counts={
-            t: counts for t, pairs in per_task.items() if (counts := _text_outcome_counts(pairs))
-        },
+        outcome_counts={t: counts for t, o in outcomes_of.items() if (counts := _text_outcome_counts(o))},
     )
 
 
@@ -107,11 +106,11 @@ def _success_where(pairs: list[tuple[dict, bool]], key: str) -> tuple[int, int]:
     return sum(chosen), len(chosen)
 
 
-def _text_outcome_counts(pairs: list[tuple[dict, bool]]) -> dict[str, int]:
+def _text_outcome_counts(outcomes: list[dict]) -> dict[str, int]:
     """Rollouts per combination of the non-boolean outcomes (None reads "none"), most common first."""
     combos = Counter(
         " ".join(f"{k}={'none' if v is None else v}" for k, v in outcome.items() if not isinstance(v, bool))
-        for outcome, _ in pairs
+        for outcome in outcomes
     )
     combos.pop("", None)
     return dict(sorted(combos.items(), key=lambda kv: (-kv[1], kv[0])))
@@ -128,24 +127,22 @@ def outcome_table(evals: list[EvalSummary]) -> str | None:
         "|" + "---|" * (len(evals) + 3),
     ]
     for task, key in keys:
-        cells = []
-        for e in evals:
-            r = e.outcomes.get(task, {}).get(key)
-            cells.append(
-                "–"
-                if r is None
-                else f"{r['pc']:.1f} [{r['ci95'][0]:.0f}–{r['ci95'][1]:.0f}] ({r['n']}/{r['of']})"
-            )
+        rates = [e.outcomes.get(task, {}).get(key) for e in evals]
+        cells = [_rate_cell(r["n"], r["of"]) if r else "–" for r in rates]
         ceiling = current_frame_ceiling(task)
         cells.append("–" if ceiling is None else f"{100 * ceiling:.0f}")
         lines.append(f"| `{task}` | {key} | " + " | ".join(cells) + " |")
-        given = []
-        for e in evals:
-            k, n = e.success_given.get(task, {}).get(key, (0, 0))
-            lo, hi = wilson_interval(k, n)
-            given.append("–" if n == 0 else f"{100 * k / n:.1f} [{100 * lo:.0f}–{100 * hi:.0f}] ({k}/{n})")
+        given = [_rate_cell(*e.success_given.get(task, {}).get(key, (0, 0))) for e in evals]
         lines.append(f"| `{task}` | success where {key} | " + " | ".join(given) + " | – |")
     return "\n".join(lines)
+
+
+def _rate_cell(k: int, n: int) -> str:
+    """ "pc [lo–hi] (k/n)" with the Wilson 95 % interval; "–" when nothing was counted."""
+    if n == 0:
+        return "–"
+    lo, hi = wilson_interval(k, n)
+    return f"{100 * k / n:.1f} [{100 * lo:.0f}–{100 * hi:.0f}] ({k}/{n})"
 
 
 def outcome_counts_lines(evals: list[EvalSummary]) -> list[str]:
