@@ -1,0 +1,45 @@
+"""The experiment configs that docs/results.md cites: each one loads, plans, and names the run
+folders the docs refer to, so the docs' commands resume the runs they report."""
+
+from pathlib import Path
+
+import pytest
+
+from pvi_pipeline.stages.experiment import load_experiment, plan_experiment
+
+DOCS_EXPERIMENTS = Path(__file__).resolve().parents[1] / "docs" / "experiments"
+CONFIGS = sorted(DOCS_EXPERIMENTS.glob("*.json"))
+
+
+def test_docs_has_experiment_configs():
+    assert CONFIGS, f"no experiment configs in {DOCS_EXPERIMENTS}"
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.stem)
+def test_docs_config_loads_and_plans_every_row(path: Path, tmp_path: Path):
+    cfg = load_experiment(str(path))
+    assert cfg.name == path.stem
+    names = [r.name for r in cfg.runs]
+    assert len(names) == len(set(names))
+    assert cfg.baseline in names
+    plan = plan_experiment(cfg, tmp_path)
+    assert set(plan.evals) == set(names)
+    report = [s for s in plan.steps if s.argv[0] == "report"]
+    assert len(report) == 1
+
+
+def test_long_recipe_studies_share_the_base_and_the_headline_run():
+    """§4's long-recipe tables name these folders under the docs' `--out /work/exp3` (folder
+    keys include the output root); the window study re-trains the same ones. Planning only:
+    nothing is written there."""
+    root = Path("/work/exp3")
+    plans = [
+        plan_experiment(load_experiment(str(DOCS_EXPERIMENTS / f"{name}.json")), root)
+        for name in ("cue-longbase-ft6000", "cue-longbase-frames")
+    ]
+    bases = [{s.output.name for s in p.steps if s.argv[0] == "train" and "base" in s.argv} for p in plans]
+    assert bases[0] == bases[1] == {"base-a2d530cafc"}
+    headline = [plans[0].evals["pvi-vjepa2-pos"], plans[1].evals["pvi-vjepa2-8f-pos"]]
+    assert headline[0] == headline[1]
+    assert headline[0].name == "pvi-cdce3ed1f5-2ef9b81e1a"
+    assert plans[0].evals["pvi-vjepa2-2f-pos"] == plans[1].evals["pvi-vjepa2-2f-pos"]
