@@ -35,11 +35,22 @@ def test_long_recipe_studies_share_the_base_and_the_headline_run():
     root = Path("/work/exp3")
     plans = [
         plan_experiment(load_experiment(str(DOCS_EXPERIMENTS / f"{name}.json")), root)
-        for name in ("cue-longbase-ft6000", "cue-longbase-frames")
+        for name in ("cue-longbase-ft6000", "cue-longbase-frames", "cue-longbase-ft12000")
     ]
     bases = [{s.output.name for s in p.steps if s.argv[0] == "train" and "base" in s.argv} for p in plans]
-    assert bases[0] == bases[1] == {"base-a2d530cafc"}
+    assert bases[0] == bases[1] == bases[2] == {"base-a2d530cafc"}
     headline = [plans[0].evals["pvi-vjepa2-pos"], plans[1].evals["pvi-vjepa2-8f-pos"]]
     assert headline[0] == headline[1]
     assert headline[0].name == "pvi-cdce3ed1f5-2ef9b81e1a"
     assert plans[0].evals["pvi-vjepa2-2f-pos"] == plans[1].evals["pvi-vjepa2-2f-pos"]
+    # The 12000-step row differs from the headline in its fine-tune length alone.
+    assert plans[2].evals["pvi-vjepa2-pos"].name == "pvi-d233a218f2-2ef9b81e1a"
+
+
+def test_press_then_pick_study_names_the_runs_results_reports():
+    """§6's table names these folders under `--out /work/exp3`."""
+    plan = plan_experiment(load_experiment(str(DOCS_EXPERIMENTS / "ptp-lowdim.json")), Path("/work/exp3"))
+    bases = {s.output.name for s in plan.steps if s.argv[0] == "train" and "base" in s.argv}
+    assert bases == {"base-027b0b82f9"}
+    assert plan.evals["pvi-vjepa2-pos"].name == "pvi-75a9b50e42-b3cce530ab"
+    assert plan.evals["none"].name == "none-78e354843c-b3cce530ab"
