@@ -1,5 +1,6 @@
 """`pvi-pipeline demos`: real MuJoCo experts into a LeRobot dataset; resume without duplicates."""
 
+import fcntl
 import json
 
 import numpy as np
@@ -76,9 +77,18 @@ def test_interrupted_run_resumes_without_duplicates(tmp_path, monkeypatch):
         + ["transfer_cube_episode_000000.mp4"]
     )
 
-    # A third run of the same command has nothing left to do.
-    result = CliRunner().invoke(_app(), args)
-    assert result.exit_code == 0 and open_dataset(out).episodes == [0, 1, 2]
+    # A third run of the same command has nothing left to do, and needs no writer lock: it
+    # passes while another worker holds it. Asking for more episodes then is refused clearly.
+    with open(out / "meta" / "pvi_writer.lock", "w") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        result = CliRunner().invoke(_app(), args)
+        assert result.exit_code == 0, result.output
+        assert open_dataset(out).episodes == [0, 1, 2]
+        more = [a if a != "3" else "4" for a in args]
+        result = CliRunner().invoke(_app(), more)
+        assert result.exit_code != 0
+        assert "another LeRobotWriter" in result.output + str(result.exception)
+    assert open_dataset(out).episodes == [0, 1, 2]
 
 
 def test_bad_options_are_user_errors(tmp_path):

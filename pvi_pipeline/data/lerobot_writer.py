@@ -134,6 +134,13 @@ def _nested_float_type(value) -> pa.DataType:
     return t
 
 
+def committed_records(root: str | Path) -> list[dict]:
+    """The commit records of `root`'s episodes, in episode order, read without the writer lock
+    (a commit record is written atomically, after its episode's files)."""
+    commits = sorted((Path(root) / fmt.COMMITS_DIR).glob("episode_*.json"))
+    return [json.loads(p.read_text()) for p in commits]
+
+
 class LeRobotWriter:
     """Append episodes to a v3.0 dataset at `root`.
 
@@ -223,7 +230,7 @@ class LeRobotWriter:
 
     def _load_commits(self) -> list[dict]:
         commits = sorted((self.root / fmt.COMMITS_DIR).glob("episode_*.json"))
-        records = [json.loads(p.read_text()) for p in commits]
+        records = committed_records(self.root)
         for i, rec in enumerate(records):
             if rec["episode_index"] != i:
                 raise DatasetError(

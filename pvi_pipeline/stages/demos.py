@@ -95,6 +95,22 @@ def _check_resume(cfg: DemosConfig) -> None:
         )
 
 
+def _finished(cfg: DemosConfig) -> bool:
+    """Every task has its episodes committed and the metadata lists them all (finalized)."""
+    from pvi_pipeline.data.lerobot import DatasetError, open_dataset
+    from pvi_pipeline.data.lerobot_writer import committed_records
+
+    records = committed_records(cfg.out)
+    if not records or any(
+        sum(r["extra"].get("sim_task") == t for r in records) < cfg.episodes for t in cfg.tasks
+    ):
+        return False
+    try:
+        return len(open_dataset(cfg.out).episodes) == len(records)
+    except (DatasetError, OSError, ValueError):  # not finalized yet: the writer's reopen repairs it
+        return False
+
+
 def env_state_names(cfg: DemosConfig) -> list[str]:
     """The dataset's `observation.environment_state` names: the tasks' own when they all share
     them, else [] (no feature). A dataset recorded before the feature existed is continued
@@ -149,6 +165,10 @@ def run(cfg: DemosConfig) -> Path:
 
     out = Path(cfg.out)
     _check_resume(cfg)
+    if _finished(cfg):  # needs no writer lock, so a cooperating worker may pass while one holds it
+        if cfg.preview:
+            write_preview(out)
+        return out
     env_names = env_state_names(cfg)
     out.mkdir(parents=True, exist_ok=True)
     (out / CONFIG_FILE).write_text(json.dumps(cfg.model_dump(), indent=2))
