@@ -54,3 +54,13 @@ def test_press_then_pick_study_names_the_runs_results_reports():
     assert bases == {"base-027b0b82f9"}
     assert plan.evals["pvi-vjepa2-pos"].name == "pvi-75a9b50e42-b3cce530ab"
     assert plan.evals["none"].name == "none-78e354843c-b3cce530ab"
+    # The window rows differ from the headline in their cache alone.
+    assert plan.evals["pvi-vjepa2-4f-pos"].name == "pvi-cfdacd6302-b3cce530ab"
+    assert plan.evals["pvi-vjepa2-16f-pos"].name == "pvi-d5b51613b2-b3cce530ab"
+
+
+def test_cue_120_demos_names_the_runs_results_reports():
+    """§4's 120-demo row names these folders under `--out /work/exp3`."""
+    plan = plan_experiment(load_experiment(str(DOCS_EXPERIMENTS / "cue-120demos.json")), Path("/work/exp3"))
+    assert plan.evals["pvi-vjepa2-pos"].name == "pvi-af02c12adc-2ef9b81e1a"
+    assert plan.evals["none"].name == "none-6b2c44e5ad-2ef9b81e1a"
