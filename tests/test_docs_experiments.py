@@ -54,7 +54,7 @@ def test_press_then_pick_study_names_the_runs_results_reports():
     assert bases == {"base-027b0b82f9"}
     assert plan.evals["pvi-vjepa2-pos"].name == "pvi-75a9b50e42-b3cce530ab"
     assert plan.evals["none"].name == "none-78e354843c-b3cce530ab"
-    # The window rows differ from the headline in their cache alone.
+    # The window rows §6 adds (their caches differ in the frame count alone).
     assert plan.evals["pvi-vjepa2-4f-pos"].name == "pvi-cfdacd6302-b3cce530ab"
     assert plan.evals["pvi-vjepa2-16f-pos"].name == "pvi-d5b51613b2-b3cce530ab"
 
