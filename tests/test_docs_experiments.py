@@ -64,3 +64,17 @@ def test_cue_120_demos_names_the_runs_results_reports():
     plan = plan_experiment(load_experiment(str(DOCS_EXPERIMENTS / "cue-120demos.json")), Path("/work/exp3"))
     assert plan.evals["pvi-vjepa2-pos"].name == "pvi-af02c12adc-2ef9b81e1a"
     assert plan.evals["none"].name == "none-6b2c44e5ad-2ef9b81e1a"
+
+
+def test_vision_press_button_study_names_the_runs_results_reports():
+    """§5's table names these folders under `--out /work/exp3`; §5's base-length rows evaluate
+    the same base by hand."""
+    plan = plan_experiment(load_experiment(str(DOCS_EXPERIMENTS / "vision-press-button.json")), Path("/work/exp3"))
+    bases = {s.output.name for s in plan.steps if s.argv[0] == "train" and "base" in s.argv}
+    assert bases == {"base-20674f2d5d"}
+    assert plan.evals["none"].name == "none-b786bdb358-3dd8c7b5b4"
+    assert plan.evals["pvi-dinov2-pos"].name == "pvi-5717b8ef42-3dd8c7b5b4"
+    assert plan.evals["pvi-vjepa2-pos"].name == "pvi-b32b230bc2-3dd8c7b5b4"
+    # The window rows differ from the headline in their cache; all share the base.
+    assert plan.evals["pvi-vjepa2-2f-pos"].name == "pvi-8abfa47142-3dd8c7b5b4"
+    assert plan.evals["pvi-vjepa2-16f-pos"].name == "pvi-3e4d001c9a-3dd8c7b5b4"

@@ -1,5 +1,8 @@
 """sim env: determinism per seed, observation shapes, action validation."""
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -72,3 +75,12 @@ def test_envs_do_not_share_state():
     a.reset(3)
     np.testing.assert_array_equal(a.data.qpos, qa)
     assert not np.array_equal(a.data.qpos, b.data.qpos)
+
+
+def test_renderer_left_open_exits_quietly():
+    """A script that never closes its rendered env must not print mujoco's EGLError traceback
+    at exit (the display is terminated before the renderer is collected)."""
+    code = "from pvi_pipeline.sim import make_env; env = make_env('transfer_cube', image_size=(32, 32), render=True); env.reset(seed=0)"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "Exception ignored" not in proc.stderr, proc.stderr

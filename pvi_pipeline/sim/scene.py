@@ -7,6 +7,8 @@ XML/STL assets are read. Facts and pitfalls: ../shared/reference/aloha_scenes.md
 
 from __future__ import annotations
 
+import atexit
+import weakref
 from collections.abc import Callable
 from pathlib import Path
 
@@ -144,6 +146,7 @@ class SceneRenderer:
         self.views = tuple(views)
         self.image_size = (int(height), int(width))
         self._renderer = mujoco.Renderer(model, height=int(height), width=int(width))
+        _track(self)
 
     def render(self, data: mujoco.MjData) -> dict[str, np.ndarray]:
         images = {}
@@ -154,3 +157,23 @@ class SceneRenderer:
 
     def close(self) -> None:
         self._renderer.close()
+
+
+_OPEN: weakref.WeakSet[SceneRenderer] = weakref.WeakSet()
+_EXIT_HOOK_REGISTERED = False
+
+
+def _track(renderer: SceneRenderer) -> None:
+    # mujoco's EGL backend terminates its display at exit, and a renderer garbage-collected after
+    # that prints an EGLError traceback. Registered after the first context exists, this hook runs
+    # before mujoco's (atexit is last in, first out) and closes what is still open.
+    global _EXIT_HOOK_REGISTERED
+    if not _EXIT_HOOK_REGISTERED:
+        atexit.register(_close_open_renderers)
+        _EXIT_HOOK_REGISTERED = True
+    _OPEN.add(renderer)
+
+
+def _close_open_renderers() -> None:
+    for renderer in list(_OPEN):
+        renderer.close()
