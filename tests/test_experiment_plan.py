@@ -142,3 +142,20 @@ def test_a_run_seed_reaches_train_and_shares_the_folder_of_that_finetune_seed(tm
         trains["train seed1"].output == next(s for s in other.steps if s.title == f"train {row.name}").output
     )
     assert trains["train seed1"].output != trains[f"train {row.name}"].output
+
+
+def test_base_head_settings_reach_the_base_train_only(tmp_path: Path):
+    from pvi_pipeline.schemas.experiment import ExperimentConfig
+
+    quick = load_experiment("quickstart")
+    assert quick.base.key_settings().keys().isdisjoint({"vl_positions", "estimate_env_state"})
+    base = quick.base.model_copy(update={"vl_positions": True, "estimate_env_state": True})
+    plan = plan_experiment(quick.model_copy(update={"base": base}), tmp_path)
+    trains = [s for s in plan.steps if s.argv[0] == "train"]
+    bases = [s for s in trains if s.argv[s.argv.index("--method") + 1] == "base"]
+    assert bases and all("--vl-positions" in s.argv and "--estimate-env-state" in s.argv for s in bases)
+    assert not any("--vl-positions" in s.argv for s in trains if s not in bases)
+    assert base.key() != quick.base.key()
+    bad = quick.model_dump() | {"finetune": quick.finetune.model_dump() | {"vl_positions": True}}
+    with pytest.raises(ValueError, match="finetune.vl_positions: it shapes the base run's head"):
+        ExperimentConfig.model_validate(bad)

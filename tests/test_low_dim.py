@@ -172,6 +172,41 @@ def test_fine_tune_inherits_the_base_env_state(lowdim, tmp_path):
     assert load_run(tuned).policy.head.cfg.env_state_dim == 3
 
 
+def test_estimate_env_state_trains_on_it_and_eval_feeds_only_the_cameras(lowdim, tmp_path):
+    from pvi_pipeline.evaluation.rollout import run_rollout
+    from pvi_pipeline.evaluation.runtime import RunPolicy
+    from pvi_pipeline.sim import get_task, make_env
+    from pvi_pipeline.training.metrics import read_metrics
+    from pvi_pipeline.training.run import read_record
+
+    _, cache, _ = lowdim
+    run = _train(cache, tmp_path / "est", estimate_env_state=True)
+    record = read_record(run)
+    assert record.head["env_state_estimate"] == 3 and record.head["env_state_dim"] == 0
+    assert set(record.stats) == {"state", "action"}  # eval reads no environment_state
+    assert all(r["env_estimate_mse"] >= 0 and "flow_loss" in r for r in read_metrics(run))
+    policy = RunPolicy.from_run(run, action_steps=4, sample_steps=2)
+    assert policy.env_state_dim == 0
+    env = make_env(TASK, image_size=SIZE, render=True)
+    obs = env.reset(7)
+    policy.reset(env, get_task(TASK), 7)
+    assert keys.B_ENV_STATE not in policy.batch(obs, policy.history.append(obs["images"]))
+    result = run_rollout(env, policy, get_task(TASK), seed=7, max_steps=8)
+    env.close()
+    assert result.steps >= 1 and not result.aborted
+    # a fine-tune inherits the estimator and keeps training it against the cache
+    tuned = _train(cache, tmp_path / "none", method="none", init=str(run), steps=1, checkpoint_every=1)
+    assert read_record(tuned).head["env_state_estimate"] == 3 and "env_estimate_mse" in read_metrics(tuned)[0]
+    with pytest.raises(ValueError, match="pick one"):
+        TrainConfig(
+            caches=[str(cache)],
+            method="base",
+            out=str(tmp_path / "x"),
+            env_state=True,
+            estimate_env_state=True,
+        )
+
+
 def test_dataset_without_env_state_trains_vision_only_and_env_state_is_refused(tmp_path):
     from pvi_pipeline.cache import CacheLoader, CacheStore
     from pvi_pipeline.data.lerobot import load_episode, open_dataset
@@ -192,6 +227,8 @@ def test_dataset_without_env_state_trains_vision_only_and_env_state_is_refused(t
     with pytest.raises(UserError, match=rf"{cache}.*'environment_state'"):
         _train(cache, tmp_path / "run-env", env_state=True)
     assert not (tmp_path / "run-env").exists()  # refused before the run dir is made
+    with pytest.raises(UserError, match=rf"{cache}: --estimate-env-state \(its training target\)"):
+        _train(cache, tmp_path / "run-est", estimate_env_state=True)
     with pytest.raises(UserError, match="environment_state"):
         CacheLoader([cache], aux=[], batch_size=2, env_state=True)
     # a fine-tune cannot switch low-dim mode on: it reads what its base read

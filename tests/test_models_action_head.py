@@ -179,3 +179,51 @@ def test_bf16_autocast_loss_close_to_fp32():
         low = head.loss(batch, noise=noise, t=t)[0]
     assert low.dtype == torch.float32  # the loss itself is reduced in fp32
     assert abs(low.item() - ref.item()) / ref.item() < 0.03
+
+
+def test_vl_positions_count_from_the_first_real_token_and_zero_weights_are_the_plain_head():
+    batch = make_batch(vl_tokens=6)  # row 1 has two tokens of left padding
+    head = tiny_head(vl_positions=8).eval()
+    ids = head.vl_position_ids(batch["vl_embs"], batch["vl_mask"])
+    assert ids.tolist() == [[0, 1, 2, 3, 4, 5], [0, 0, 0, 1, 2, 3]]
+    assert head.vl_position_ids(batch["vl_embs"], None).tolist()[1] == [0, 1, 2, 3, 4, 5]
+    noise, t = torch.randn(2, 16, 32, generator=torch.Generator().manual_seed(0)), torch.tensor([0.2, 0.6])
+    plain = tiny_head().eval()
+    assert "vl_position_embedding.weight" not in dict(plain.named_parameters())  # N1.5's keys unchanged
+    plain.load_state_dict({k: v for k, v in head.state_dict().items() if k != "vl_position_embedding.weight"})
+    assert not torch.equal(head.loss(batch, noise=noise, t=t)[0], plain.loss(batch, noise=noise, t=t)[0])
+    with torch.no_grad():
+        head.vl_position_embedding.weight.zero_()
+    torch.testing.assert_close(head.loss(batch, noise=noise, t=t)[0], plain.loss(batch, noise=noise, t=t)[0])
+    with pytest.raises(ValueError, match="vl_positions=4"):
+        tiny_head(vl_positions=4).loss(batch)
+    with pytest.raises(ValueError, match="vl_positions must be >= 0"):
+        ActionHeadConfig.preset("tiny", vl_positions=-1)
+
+
+def test_env_state_estimate_is_fed_with_the_state_and_trained_against_the_target():
+    batch = make_batch()
+    env = torch.randn(2, 3, generator=torch.Generator().manual_seed(5))
+    noise, t = torch.randn(2, 16, 32, generator=torch.Generator().manual_seed(6)), torch.tensor([0.3, 0.8])
+    head = tiny_head(env_state_estimate=3).eval()
+    loss, metrics = head.loss({**batch, "environment_state": env}, noise=noise, t=t)
+    with torch.no_grad():
+        estimate = head.env_estimator(
+            head.process_vl(batch["vl_embs"], None, batch["vl_mask"]), batch["vl_mask"]
+        )
+    mse = float(((estimate - env) ** 2).mean())
+    assert metrics["env_estimate_mse"] == pytest.approx(mse, rel=1e-5)
+    assert metrics["loss"] == pytest.approx(metrics["flow_loss"] + mse, rel=1e-5)
+    assert float(loss) == pytest.approx(metrics["loss"])
+    # the flow part is what a head reading state ++ estimate computes
+    wide = tiny_head(state_dim=17).eval()
+    wide.load_state_dict({k: v for k, v in head.state_dict().items() if not k.startswith("env_estimator.")})
+    flow, _ = wide.loss({**batch, "state": torch.cat([batch["state"], estimate], -1)}, noise=noise, t=t)
+    assert float(flow) == pytest.approx(metrics["flow_loss"], rel=1e-5)
+    with pytest.raises(ValueError, match="training needs batch"):
+        head.loss(batch)
+    # inference needs no environment state: the policy is vision only
+    actions = head.sample(batch, steps=2, generator=torch.Generator().manual_seed(0))
+    assert actions.shape == (2, 16, 14) and torch.isfinite(actions).all()
+    with pytest.raises(ValueError, match="env_state_estimate"):
+        ActionHeadConfig.preset("tiny", env_state_dim=30, env_state_estimate=30)

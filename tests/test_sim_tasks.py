@@ -95,6 +95,7 @@ def test_press_button_expert_press_is_latched_for_the_instructed_arm(envs, seed)
     _, ok = rollout_expert("press_button", seed, env=env)
     side = "left" if env.data.body("button").xpos[0] < 0 else "right"
     assert ok and env.task.press.arm == side and env.task.press.pressed_at is not None
+    assert env.task.outcome() == {"arm": side, "went_down": side, "chose_instructed_arm": True}
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -103,6 +104,8 @@ def test_press_button_with_the_wrong_arm_is_not_success(envs, seed):
     env = envs["press_button"]
     assert buttons.depth(env.data, "button") >= buttons.PRESSED_DEPTH, "the wrong arm should still press"
     assert env.task.press.pressed_at is None and not ok
+    wrong = OTHER_ARM[env.task.instructed_arm()]
+    assert env.task.outcome()["went_down"] == wrong and env.task.outcome()["chose_instructed_arm"] is False
 
 
 def test_press_button_with_both_arms_is_not_success(envs):

@@ -498,3 +498,20 @@ def test_focus_frames_are_recorded_and_sampled(demo_cache, tmp_path):
 def _ids_of(loader, k):
     src = loader.sources
     return [(src[c].ram["episode_index"][i], src[c].ram["frame_index"][i]) for c, i in loader.samples(k)]
+
+
+def test_vl_positions_base_sizes_them_from_the_cache_and_fine_tunes_inherit_them(demo_cache, tmp_path):
+    from pvi_pipeline.cache.store import CacheStore
+    from pvi_pipeline.training.run import read_record
+
+    tokens = CacheStore.open(demo_cache).features["vl_embs"][0][0]
+    base = tmp_path / "base"
+    train(_cfg(demo_cache, base, steps=2, vl_positions=True), progress=False)
+    record = read_record(base)
+    assert record.train.vl_positions and record.head["vl_positions"] == tokens
+    assert _weights(base)["vl_position_embedding.weight"].shape[0] == tokens
+    tuned = tmp_path / "none"
+    train(_cfg(demo_cache, tuned, method="none", init=str(base), steps=1, checkpoint_every=1), progress=False)
+    assert load_run(tuned).policy.head.cfg.vl_positions == tokens
+    with pytest.raises(ValueError, match="--vl-positions shapes a base run"):
+        _cfg(demo_cache, tuned, method="none", init=str(base), vl_positions=True)

@@ -45,6 +45,7 @@ class HeadContext:
     embodiment_id: Tensor
     action: Tensor | None = None
     loss_mask: Tensor | None = None
+    estimate_loss: Tensor | None = None  # training, env_state_estimate > 0: MSE of the estimate
 
     @property
     def batch_size(self) -> int:
@@ -76,12 +77,19 @@ class FlowMatchingActionHead(nn.Module):
         else:
             self.vlln = nn.Identity()
             self.vl_self_attention = nn.Identity()
+        if cfg.env_state_estimate:
+            self.env_estimator = EnvStateEstimator(cfg.backbone_embedding_dim, cfg.env_state_estimate)
+        if cfg.vl_positions:
+            self.vl_position_embedding = nn.Embedding(cfg.vl_positions, cfg.backbone_embedding_dim)
+            nn.init.normal_(self.vl_position_embedding.weight, mean=0.0, std=0.02)
 
     # ---- inputs -------------------------------------------------------------------------------
     def pad_state(self, state: Tensor) -> Tensor:
         """state [B, S (+ E)] -> [B, 1, max_state_dim] (zero-padded; longer states truncated, as N1.5)."""
-        name = "state" if not self.cfg.env_state_dim else "state ++ environment_state"
-        _check_width(name, state, self.cfg.state_dim + self.cfg.env_state_dim, ndim=2)
+        cfg = self.cfg
+        name = "state" + (" ++ environment_state" if cfg.env_state_dim else "")
+        name += " ++ estimated environment_state" if cfg.env_state_estimate else ""
+        _check_width(name, state, cfg.state_dim + cfg.env_state_dim + cfg.env_state_estimate, ndim=2)
         state = state[:, : self.cfg.max_state_dim]
         return F.pad(state, (0, self.cfg.max_state_dim - state.shape[-1]))[:, None]
 
@@ -120,12 +128,30 @@ class FlowMatchingActionHead(nn.Module):
 
     def vl_stack_frozen(self) -> bool:
         params = list(self.vlln.parameters()) + list(self.vl_self_attention.parameters())
+        if self.cfg.vl_positions:
+            params += list(self.vl_position_embedding.parameters())
         return all(not p.requires_grad for p in params)
 
-    def process_vl(self, vl_embs: Tensor, vl_mask: Tensor | None) -> Tensor:
-        """vlln + vl_self_attention: [B, S, Dvl] -> [B, S, Dvl]. No grad when both are frozen."""
+    def vl_position_ids(self, vl_embs: Tensor, real: Tensor | None) -> Tensor:
+        """[B, S] long: each token's index counted from the first real one (the VLM pads on the
+        left, so an image token keeps its index whatever the instruction's length)."""
+        B, S = vl_embs.shape[:2]
+        if S > self.cfg.vl_positions:
+            raise ValueError(
+                f"batch['vl_embs'] has {S} tokens; the head has vl_positions={self.cfg.vl_positions}"
+            )
+        if real is None:
+            return torch.arange(S, device=vl_embs.device).expand(B, S)
+        return (real.long().cumsum(-1) - 1).clamp(min=0)
+
+    def process_vl(self, vl_embs: Tensor, vl_mask: Tensor | None, real: Tensor | None = None) -> Tensor:
+        """vlln (+ position embeddings) + vl_self_attention: [B, S, Dvl] -> [B, S, Dvl]. No grad
+        when all are frozen. `vl_mask`: the attention mask (None as N1.5); `real`: the batch's
+        mask of real tokens, which places the position embeddings."""
         with torch.set_grad_enabled(torch.is_grad_enabled() and not self.vl_stack_frozen()):
             hidden = self.vlln(vl_embs)
+            if self.cfg.vl_positions:
+                hidden = hidden + self.vl_position_embedding(self.vl_position_ids(vl_embs, real))
             if isinstance(self.vl_self_attention, SelfAttentionTransformer):
                 return self.vl_self_attention(hidden, vl_mask)
             return self.vl_self_attention(hidden)
@@ -143,15 +169,31 @@ class FlowMatchingActionHead(nn.Module):
                     f"the head has env_state_dim={self.cfg.env_state_dim}: batch[{keys.B_ENV_STATE!r}] is missing"
                 )
             state = torch.cat([state, batch[keys.B_ENV_STATE].to(state.device, state.dtype)], dim=-1)
-        vl_mask = batch.get(keys.B_VL_MASK) if self.cfg.use_vl_mask else None
-        if vl_mask is not None:
-            vl_mask = vl_mask.to(device=device, dtype=torch.bool)
+        batch_mask = batch.get(keys.B_VL_MASK)
+        if batch_mask is not None:
+            batch_mask = batch_mask.to(device=device, dtype=torch.bool)
+        vl_mask = batch_mask if self.cfg.use_vl_mask else None
         emb_id = self.embodiment_ids(batch, B, device)
+        vl_tokens = self.process_vl(vl_embs, vl_mask, batch_mask)
+        estimate_loss = None
+        if self.cfg.env_state_estimate:  # the object state from the tokens, fed as low-dim mode feeds it
+            estimate = self.env_estimator(vl_tokens, batch_mask)
+            state = torch.cat([state, estimate.to(state.dtype)], dim=-1)
+            if training:
+                if keys.B_ENV_STATE not in batch:
+                    raise ValueError(
+                        f"the head estimates environment_state (env_state_estimate={self.cfg.env_state_estimate}): "
+                        f"training needs batch[{keys.B_ENV_STATE!r}] as its target"
+                    )
+                target = batch[keys.B_ENV_STATE].to(estimate.device, estimate.dtype)
+                _check_width("environment_state", target, self.cfg.env_state_estimate, ndim=2)
+                estimate_loss = F.mse_loss(estimate, target)
         ctx = HeadContext(
-            vl_tokens=self.process_vl(vl_embs, vl_mask),
+            vl_tokens=vl_tokens,
             vl_mask=vl_mask,
             state_tokens=self.state_encoder(self.pad_state(state.to(dtype)), emb_id),  # (B, 1, D)
             embodiment_id=emb_id,
+            estimate_loss=estimate_loss,
         )
         if training:
             action = self.pad_action(batch[keys.B_ACTION].to(dtype))
@@ -209,7 +251,13 @@ class FlowMatchingActionHead(nn.Module):
         loss = fm.masked_mse(pred, target, ctx.loss_mask)
         if loss.is_meta:  # shape checks on the meta device: no values to report
             return loss, {}
-        return loss, {"loss": float(loss.detach()), "t_mean": float(t.mean())}
+        metrics = {"loss": float(loss.detach()), "t_mean": float(t.mean())}
+        if ctx.estimate_loss is not None:  # the total is the loss; its flow part stays comparable
+            metrics["flow_loss"] = metrics["loss"]
+            metrics["env_estimate_mse"] = float(ctx.estimate_loss.detach())
+            loss = loss + cfg.env_estimate_weight * ctx.estimate_loss
+            metrics["loss"] = float(loss.detach())
+        return loss, metrics
 
     @torch.no_grad()
     def flow_sample(
@@ -246,6 +294,22 @@ class FlowMatchingActionHead(nn.Module):
         with torch.no_grad():
             ctx = self.encode_context(batch, training=False)
         return self.flow_sample(ctx, lambda x, tau: self.velocity(ctx, x, tau), steps=steps, **kwargs)
+
+
+class EnvStateEstimator(nn.Module):
+    """[B, S, D] VL tokens -> [B, E]: one learned query attends over the real tokens, an MLP reads it."""
+
+    def __init__(self, width: int, out_dim: int, heads: int = 4):
+        super().__init__()
+        self.query = nn.Parameter(torch.randn(1, 1, width) * 0.02)
+        self.attention = nn.MultiheadAttention(width, heads, batch_first=True)
+        self.mlp = nn.Sequential(nn.Linear(width, width), nn.GELU(), nn.Linear(width, out_dim))
+
+    def forward(self, tokens: Tensor, real: Tensor | None = None) -> Tensor:
+        query = self.query.to(tokens.dtype).expand(tokens.shape[0], -1, -1)
+        pad = None if real is None else ~real
+        pooled, _ = self.attention(query, tokens, tokens, key_padding_mask=pad, need_weights=False)
+        return self.mlp(pooled[:, 0])
 
 
 def _check_width(name: str, x: Tensor, expected: int, ndim: int) -> None:

@@ -31,6 +31,13 @@ class ActionHeadConfig:
     # max_state_dim. 0: the head reads no environment state. Adds no parameter (the state
     # encoder always reads max_state_dim inputs), so N1.5 weights load either way.
     env_state_dim: int = 0
+    # Estimated environment state: width E of an object state the head predicts from its VL
+    # tokens (`env_estimator`: a learned query attending over them, then an MLP) and feeds with
+    # the robot state, as low-dim mode feeds the true one. Trained against the cache's
+    # environment_state (an MSE added to the flow loss, weighted by env_estimate_weight), so it
+    # needs no environment state at inference: a vision-only policy. 0: none.
+    env_state_estimate: int = 0
+    env_estimate_weight: float = 1.0
 
     # Widths. input_embedding_dim must equal the DiT inner width (heads x head_dim).
     hidden_size: int = 1024  # DiT output width = action-decoder input width
@@ -58,6 +65,12 @@ class ActionHeadConfig:
     vl_dropout: float = 0.2
     # N1.5 passes the VL mask to the DiT but ignores it (reference §2.3); False reproduces that.
     use_vl_mask: bool = False
+    # Learned position embeddings (`vl_position_embedding`, one per real-token position, counted
+    # from the first unpadded token) added to the VL tokens after vlln. 0: none, as N1.5, whose
+    # VLM's tokens already say where they came from. The DiT's cross-attention is blind to token
+    # order, and the tiny random VLM's tokens carry their position weakly: measured, a vision base
+    # without them picks the press_button arm at chance (docs/results.md §2).
+    vl_positions: int = 0
 
     # Init std of the embodiment-specific W matrices. N1.5 uses 0.02 whatever the width, which
     # its checkpoint overwrites anyway; trained from scratch at small width it leaves the noisy
@@ -90,12 +103,18 @@ class ActionHeadConfig:
                 f"ActionHeadConfig: state_dim/action_dim ({self.state_dim}/{self.action_dim}) exceed "
                 f"max_state_dim/max_action_dim ({self.max_state_dim}/{self.max_action_dim})"
             )
-        if self.env_state_dim < 0 or self.state_dim + self.env_state_dim > self.max_state_dim:
+        extra = self.env_state_dim + self.env_state_estimate
+        if (
+            min(self.env_state_dim, self.env_state_estimate) < 0
+            or self.state_dim + extra > self.max_state_dim
+        ):
             raise ValueError(
-                f"ActionHeadConfig: state_dim + env_state_dim ({self.state_dim} + {self.env_state_dim}) "
-                f"must lie in [state_dim, max_state_dim = {self.max_state_dim}]: the environment state "
-                "shares the padded state vector"
+                f"ActionHeadConfig: state_dim + env_state_dim + env_state_estimate ({self.state_dim} + "
+                f"{self.env_state_dim} + {self.env_state_estimate}) must lie in [state_dim, max_state_dim "
+                f"= {self.max_state_dim}]: the environment state shares the padded state vector"
             )
+        if self.vl_positions < 0:
+            raise ValueError(f"ActionHeadConfig: vl_positions must be >= 0, got {self.vl_positions}")
         if self.action_horizon > self.max_seq_len:
             raise ValueError("ActionHeadConfig: action_horizon exceeds max_seq_len")
 

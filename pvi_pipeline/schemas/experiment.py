@@ -61,7 +61,14 @@ class TrainConfig(_Strict):
     # `train --focus-frames START:END --focus-repeat N`: oversample the decisive anchors.
     focus_frames: tuple[int, int] | None = None
     focus_repeat: int = Field(4, ge=1)
-    later_fields: ClassVar[frozenset[str]] = frozenset({"focus_frames", "focus_repeat"})
+    # The base run's head (`train --vl-positions`, `train --estimate-env-state`); fine-tunes
+    # inherit it.
+    vl_positions: bool = False
+    estimate_env_state: bool = False
+    later_fields: ClassVar[frozenset[str]] = frozenset(
+        {"focus_frames", "focus_repeat", "vl_positions", "estimate_env_state"}
+    )
+    head_fields: ClassVar[tuple[str, ...]] = ("vl_positions", "estimate_env_state")
 
 
 class RunConfig(_Strict):
@@ -133,6 +140,15 @@ class ExperimentConfig(_Strict):
         dup = {n for n in names if names.count(n) > 1}
         if dup:
             raise ValueError(f"run names must be unique, repeated: {sorted(dup)}")
+        return self
+
+    @model_validator(mode="after")
+    def _head_settings_belong_to_the_base(self) -> ExperimentConfig:
+        for name in TrainConfig.head_fields:
+            if getattr(self.finetune, name):
+                raise ValueError(
+                    f"finetune.{name}: it shapes the base run's head (set base.{name}); fine-tunes inherit it"
+                )
         return self
 
     def extract_for(self, run: RunConfig) -> ExtractConfig:

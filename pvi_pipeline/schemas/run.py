@@ -101,6 +101,19 @@ class TrainConfig(_Strict):
         "--plain-projector; the schema default stays off, so records written before the field "
         "existed read as the plain projector they were trained with.",
     )
+    estimate_env_state: bool = Field(
+        False,
+        description="A base run's head estimates the cache's observation.environment_state from its VL "
+        "tokens and feeds the estimate with the robot state; the estimate is trained against the "
+        "cached value, so the policy needs no environment state at inference (vision only). A "
+        "fine-tune inherits its base's head.",
+    )
+    vl_positions: bool = Field(
+        False,
+        description="A base run's head adds learned position embeddings to the VL tokens (one per "
+        "token of the cache's VLM sequence), so its cross-attention can tell which camera and patch "
+        "a token came from. A fine-tune inherits its base's head.",
+    )
     focus_frames: tuple[int, int] | None = Field(
         None,
         description="Oversample the samples anchored at frames [start, end) of every episode "
@@ -131,6 +144,21 @@ class TrainConfig(_Strict):
         if self.method not in AUX_METHODS and self.aux:
             raise ValueError(
                 f"method '{self.method}' takes no auxiliary features: drop --aux {' '.join(self.aux)}"
+            )
+        if self.estimate_env_state and self.method != "base":
+            raise ValueError(
+                "--estimate-env-state shapes a base run's head; a fine-tune takes its head from --init "
+                "(train the base with --estimate-env-state)"
+            )
+        if self.estimate_env_state and self.env_state:
+            raise ValueError(
+                "--estimate-env-state predicts the environment state the policy would otherwise read; "
+                "--env-state feeds the true one: pick one"
+            )
+        if self.vl_positions and self.method != "base":
+            raise ValueError(
+                "--vl-positions shapes a base run's head; a fine-tune takes its head from --init "
+                "(train the base with --vl-positions)"
             )
         if self.focus_frames is not None and not 0 <= self.focus_frames[0] < self.focus_frames[1]:
             raise ValueError(f"--focus-frames {self.focus_frames}: need 0 <= start < end")

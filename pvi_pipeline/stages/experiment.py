@@ -130,6 +130,8 @@ def plan_experiment(cfg: ExperimentConfig, root: Path, scheduler: str | None = N
         if tc.focus_frames:
             start, end = tc.focus_frames
             flags += ["--focus-frames", f"{start}:{end}", "--focus-repeat", str(tc.focus_repeat)]
+        flags += ["--vl-positions"] if tc.vl_positions else []
+        flags += ["--estimate-env-state"] if tc.estimate_env_state else []
         return flags + (["--env-state"] if tc.env_state else [])
 
     def base_for(cache: Path) -> Path:

@@ -84,6 +84,23 @@ def command(
         "cued_pick: the position-aware branch chose the cued side in 82 % of 50 rollouts, the "
         "plain one in 44 % (docs/results.md §4).",
     ),
+    estimate_env_state: bool = typer.Option(
+        False,
+        "--estimate-env-state",
+        help="Base runs: the head predicts the cache's observation.environment_state (object poses) "
+        "from its VL tokens and feeds the prediction with the robot state, trained against the "
+        "cached value (MSE added to the loss). Eval then needs only the cameras: a vision-only "
+        "policy with privileged supervision in training. Measured on press_button: "
+        "docs/results.md §2.",
+    ),
+    vl_positions: bool = typer.Option(
+        False,
+        "--vl-positions",
+        help="Base runs: add learned position embeddings to the VL tokens, so the head's "
+        "cross-attention knows which camera and patch each token came from (N1.5's VLM tokens "
+        "carry that themselves; the tiny random VLM's barely do). Measured on press_button, "
+        "vision only: see docs/results.md §2.",
+    ),
     focus_frames: str = typer.Option(
         None,
         "--focus-frames",
@@ -135,6 +152,8 @@ def command(
             zero_init=not no_zero_init,
             freeze_projector=freeze_projector,
             aux_positions=resolve_aux_positions(method, aux_positions),
+            estimate_env_state=estimate_env_state,
+            vl_positions=vl_positions,
             focus_frames=parse_frame_range(focus_frames) if focus_frames else None,
             focus_repeat=focus_repeat,
             dropout=dropout,

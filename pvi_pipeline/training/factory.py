@@ -26,12 +26,16 @@ def head_config_from_dict(d: dict):
     return ActionHeadConfig.from_dict(d)
 
 
-def make_head_config(preset: str, vlm_width: int, dropout: float | None, env_state_dim: int = 0) -> dict:
-    """Resolved ActionHeadConfig (as a dict) for the given preset, the cache's VLM width and
-    (low-dim mode) the width of its environment_state."""
+def make_head_config(
+    preset: str, vlm_width: int, dropout: float | None, env_state_dim: int = 0, vl_positions: int = 0
+) -> dict:
+    """Resolved ActionHeadConfig (as a dict) for the given preset, the cache's VLM width,
+    (low-dim mode) the width of its environment_state and (--vl-positions) its VLM token count."""
     from pvi_pipeline.models.config import ActionHeadConfig
 
     overrides = {"backbone_embedding_dim": vlm_width, "env_state_dim": env_state_dim}
+    if vl_positions:
+        overrides["vl_positions"] = vl_positions
     if dropout is not None:  # both dropouts of N1.5: the DiT's and the VL self-attention's
         overrides["dropout"] = dropout
         overrides["vl_dropout"] = dropout

@@ -258,13 +258,23 @@ def _resolve_env_state(cfg: TrainConfig, stores, base: BaseRef, head_cfg: dict) 
     adds no parameter)."""
     if base.kind in ("scratch", "groot"):
         env_dim = _cache_env_state(stores, head_cfg) if cfg.env_state else 0
-        return head_cfg | {"env_state_dim": env_dim}
+        why = "--estimate-env-state (its training target)"
+        estimate = _cache_env_state(stores, head_cfg, why) if cfg.estimate_env_state else 0
+        return head_cfg | {"env_state_dim": env_dim, "env_state_estimate": estimate}
     base_dim = int(head_cfg.get("env_state_dim", 0))
     if cfg.env_state and not base_dim:
         raise UserError(
             f"--env-state: base run {base.path} was trained without environment_state, and a fine-tune "
             "reads what its base read; train the base with --env-state"
         )
+    estimate = int(head_cfg.get("env_state_estimate", 0))
+    if estimate:  # the estimate keeps training against the cached value
+        why = f"base run {base.path} (estimates environment_state, inherited by its fine-tunes)"
+        if _cache_env_state(stores, head_cfg, why) != estimate:
+            raise UserError(
+                f"{stores[0].path}: '{ENV_STATE_FEATURE}' has another width than the {estimate} dims "
+                f"base run {base.path} estimates; fine-tune on caches of the same task objects"
+            )
     if base_dim:
         why = f"base run {base.path} (trained in low-dim mode, inherited by its fine-tunes)"
         env_dim = _cache_env_state(stores, head_cfg, why)
@@ -297,8 +307,10 @@ def prepare(cfg: TrainConfig, world_size: int = 1) -> Prepared:
     stores = _open_caches(cfg)
     first = stores[0]
     aux = _resolve_aux(cfg, stores)
-    vlm_width = int(first.features["vl_embs"][0][-1])  # [S, D]
-    head_cfg = make_head_config(cfg.preset, vlm_width, cfg.dropout)
+    vl_tokens, vlm_width = (int(n) for n in first.features["vl_embs"][0])  # [S, D]
+    head_cfg = make_head_config(
+        cfg.preset, vlm_width, cfg.dropout, vl_positions=vl_tokens if cfg.vl_positions else 0
+    )
     base_ref, head_cfg, base_tensors = _resolve_base(cfg, first.vlm, vlm_width, first.window, head_cfg)
     head_cfg = _resolve_env_state(cfg, stores, base_ref, head_cfg)
     # The run keeps the stats of what it reads: environment_state only in low-dim mode.
@@ -439,7 +451,7 @@ def make_loader(cfg: TrainConfig, record: RunRecord, info: distributed.DistInfo,
         rank=info.rank,
         world_size=info.world_size,
         weights=cfg.task_weights,
-        env_state=bool(record.head.get("env_state_dim", 0)),
+        env_state=bool(record.head.get("env_state_dim", 0) or record.head.get("env_state_estimate", 0)),
         focus=(*cfg.focus_frames, cfg.focus_repeat) if cfg.focus_frames else None,
     )
     return BackgroundBatches(loader) if background else loader

@@ -33,8 +33,11 @@ def run_summary(
     n_total = sum(p.numel() for p in policy.parameters())
     samples = sum(samples_per_cache)
     caches = ", ".join(f"{Path(c).name} ({n:,})" for c, n in zip(cfg.caches, samples_per_cache, strict=True))
-    low_dim = bool(record.head.get("env_state_dim", 0))
-    inputs = ["state", "VLM tokens"] + (["environment_state"] if low_dim else []) + list(record.aux)
+    head = record.head
+    vlm = "VLM tokens" + (" (+ learned positions)" if head.get("vl_positions") else "")
+    inputs = ["state", vlm] + (["environment_state"] if head.get("env_state_dim") else []) + list(record.aux)
+    if head.get("env_state_estimate"):
+        inputs.append("environment_state estimated from the VLM tokens (its MSE added to the loss)")
     start = f"resuming at step {resume_step}" if resume_step else "from step 0"
     base = f", init {cfg.init}" if cfg.init else ""
     threads = f", {torch.get_num_threads()} threads" if device.type == "cpu" else ""

@@ -11,9 +11,14 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from pvi_pipeline.sim.scene import tcp_site
 from pvi_pipeline.sim.tasks import buttons
 from pvi_pipeline.sim.tasks.base import CLOSED, PICK_QUAT, Plan, Task, TaskSpec, wp
 from pvi_pipeline.sim.tasks.buttons import PRESS_TCP_ABOVE_TOP
+
+# A TCP this far above the cap top has left the home pose (~25 cm) for the table: the expert
+# hovers at 8 cm before it presses, the other arm stays home.
+WENT_DOWN_M = 0.12
 
 # 4 mm deeper than the nominal press so the cap ends past the 8 mm 'pressed' depth.
 PRESS_TCP_Z = PRESS_TCP_ABOVE_TOP - 0.004
@@ -49,9 +54,21 @@ class PressButton(Task):
 
     def reset_episode(self) -> None:
         self.press.reset(arm=self.instructed_arm())
+        self.went_down: str | None = None  # the first arm whose TCP came within WENT_DOWN_M of the cap top
 
     def after_step(self, data) -> None:
         self.press.update(data)
+        if self.went_down is None:
+            low = WENT_DOWN_M + buttons.cap_top_z()
+            self.went_down = next(
+                (a for a in ("left", "right") if data.site(tcp_site(a)).xpos[2] < low), None
+            )
+
+    def outcome(self) -> dict:
+        """The side apart from the press: did the instructed arm go down first (a policy that
+        picks the side at random fails half its rollouts however well it presses)."""
+        arm = self.instructed_arm()
+        return {"arm": arm, "went_down": self.went_down, "chose_instructed_arm": self.went_down == arm}
 
     def success(self, data) -> bool:
         return (
