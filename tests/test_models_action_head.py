@@ -214,12 +214,12 @@ def test_env_state_estimate_is_fed_with_the_state_and_trained_against_the_target
     mse = float(((estimate - env) ** 2).mean())
     assert metrics["env_estimate_mse"] == pytest.approx(mse, rel=1e-5)
     assert metrics["loss"] == pytest.approx(metrics["flow_loss"] + mse, rel=1e-5)
-    assert float(loss) == pytest.approx(metrics["loss"])
+    assert float(loss.detach()) == pytest.approx(metrics["loss"])
     # the flow part is what a head reading state ++ estimate computes
     wide = tiny_head(state_dim=17).eval()
     wide.load_state_dict({k: v for k, v in head.state_dict().items() if not k.startswith("env_estimator.")})
     flow, _ = wide.loss({**batch, "state": torch.cat([batch["state"], estimate], -1)}, noise=noise, t=t)
-    assert float(flow) == pytest.approx(metrics["flow_loss"], rel=1e-5)
+    assert float(flow.detach()) == pytest.approx(metrics["flow_loss"], rel=1e-5)
     with pytest.raises(ValueError, match="training needs batch"):
         head.loss(batch)
     # inference needs no environment state: the policy is vision only
