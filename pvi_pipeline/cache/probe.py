@@ -138,6 +138,16 @@ def _folds(groups: np.ndarray, k: int, seed: int) -> list[np.ndarray]:
 
 def cross_validated_r2(x: np.ndarray, y: np.ndarray, groups: np.ndarray, folds: int = 5, seed: int = 0):
     """(R^2, RMSE) of out-of-fold ridge predictions of y [n] from x [n, d], folds by episode."""
+    err = cross_validated_predictions(x, y, groups, folds, seed) - y
+    ss_tot = float(np.sum((y - y.mean()) ** 2)) or 1.0
+    return 1.0 - float(np.sum(err**2)) / ss_tot, float(np.sqrt(np.mean(err**2)))
+
+
+def cross_validated_predictions(
+    x: np.ndarray, y: np.ndarray, groups: np.ndarray, folds: int = 5, seed: int = 0
+) -> np.ndarray:
+    """Out-of-fold ridge predictions of y [n] from x [n, d] (folds by episode, alpha picked on an
+    inner episode split of each training fold)."""
     x = x.reshape(len(x), -1).astype(np.float64)
     pred = np.empty_like(y, dtype=np.float64)
     for held in _folds(groups, folds, seed):
@@ -149,9 +159,7 @@ def cross_validated_r2(x: np.ndarray, y: np.ndarray, groups: np.ndarray, folds: 
         inner = np.isin(groups[train], _folds(groups[train], 4, seed + 1)[0])  # an inner episode split
         alpha = _pick_alpha(k_train, y[train], inner)
         pred[test] = _ridge_path(k_train, y[train], xs[test] @ xs[train].T)[alpha]
-    err = pred - y
-    ss_tot = float(np.sum((y - y.mean()) ** 2)) or 1.0
-    return 1.0 - float(np.sum(err**2)) / ss_tot, float(np.sqrt(np.mean(err**2)))
+    return pred
 
 
 def probe_cache(

@@ -145,20 +145,19 @@ class TrainConfig(_Strict):
             raise ValueError(
                 f"method '{self.method}' takes no auxiliary features: drop --aux {' '.join(self.aux)}"
             )
-        if self.estimate_env_state and self.method != "base":
-            raise ValueError(
-                "--estimate-env-state shapes a base run's head; a fine-tune takes its head from --init "
-                "(train the base with --estimate-env-state)"
-            )
+        for flag, on in (
+            ("--estimate-env-state", self.estimate_env_state),
+            ("--vl-positions", self.vl_positions),
+        ):
+            if on and self.method != "base":
+                raise ValueError(
+                    f"{flag} shapes a base run's head; a fine-tune takes its head from --init "
+                    f"(train the base with {flag})"
+                )
         if self.estimate_env_state and self.env_state:
             raise ValueError(
                 "--estimate-env-state predicts the environment state the policy would otherwise read; "
                 "--env-state feeds the true one: pick one"
-            )
-        if self.vl_positions and self.method != "base":
-            raise ValueError(
-                "--vl-positions shapes a base run's head; a fine-tune takes its head from --init "
-                "(train the base with --vl-positions)"
             )
         if self.focus_frames is not None and not 0 <= self.focus_frames[0] < self.focus_frames[1]:
             raise ValueError(f"--focus-frames {self.focus_frames}: need 0 <= start < end")

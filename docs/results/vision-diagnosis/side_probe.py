@@ -1,43 +1,28 @@
-"""Is the button's side decodable from the cached tokens at the episode's first frames?"""
+"""Is the button's side decodable from the cached tokens at an episode's first frames?
+
+The project's probe (`pvi_pipeline.cache.probe`: the same reader, ridge and episode folds as
+`pvi-pipeline probe`) predicts button.x out of fold; the side is the prediction's sign."""
 
 import sys
 
 import numpy as np
 
+from pvi_pipeline.cache.probe import cross_validated_predictions, read_samples
 from pvi_pipeline.cache.store import CacheStore
 
-cs = CacheStore.open(sys.argv[1])
-units = [u.id for u in cs.units()]
-parts = [cs.read_unit(u) for u in units]
-store = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-fi = store["frame_index"]
-ep = store["episode_index"]
-env = store["environment_state"]
-for fmax in (0, 8, 20, 60):
-    sel = np.where(fi <= fmax)[0]
-    y = np.sign(env[sel, 0])
-    for feat in ("vl_embs", "dinov2", "vjepa2"):
-        if feat not in store:
-            continue
-        X = store[feat][sel].reshape(len(sel), -1).astype(np.float64)
-        eps = np.unique(ep[sel])
-        rng = np.random.default_rng(0)
-        rng.shuffle(eps)
-        folds = np.array_split(eps, 5)
-        acc = []
-        for f in folds:
-            te = np.isin(ep[sel], f)
-            tr = ~te
-            mu, sd = X[tr].mean(0), X[tr].std(0) + 1e-6
-            A = (X[tr] - mu) / sd
-            B = (X[te] - mu) / sd
-            lam = 10.0 * A.shape[1]
-            # ridge in the dual (n << d)
-            K = A @ A.T
-            alpha = np.linalg.solve(K + lam * np.eye(len(K)) * 1e-3, y[tr])
-            pred = B @ (A.T @ alpha)
-            acc.append(np.mean(np.sign(pred) == y[te]))
-        print(
-            f"frames <= {fmax:3d} ({len(sel)} samples) {feat:8s} shape {store[feat].shape[1:]}: side accuracy {np.mean(acc):.3f}",
-            flush=True,
-        )
+store = CacheStore.open(sys.argv[1])
+manifest = store.manifest()
+frames = manifest.column("frame_index").to_numpy()
+episodes = manifest.column("episode_index").to_numpy()
+units = np.asarray(manifest.column("unit").to_pylist())
+rows = manifest.column("sample").to_numpy()
+features = [f for f in ("vl_embs", "dinov2", "vjepa2") if f in store.layout.features]
+for last in (0, 8, 20, 60):
+    pick = np.flatnonzero(frames <= last)
+    data, order = read_samples(store, [*features, "environment_state"], units[pick], rows[pick])
+    groups = episodes[pick][order]
+    x_true = data["environment_state"][:, 0].astype(np.float64)
+    for f in features:
+        pred = cross_validated_predictions(data[f], x_true, groups, folds=5, seed=0)
+        accuracy = float(np.mean(np.sign(pred) == np.sign(x_true)))
+        print(f"frames <= {last:3d} ({len(pick)} samples) {f:8s}: side accuracy {accuracy:.3f}", flush=True)

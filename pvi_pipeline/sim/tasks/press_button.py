@@ -19,6 +19,7 @@ from pvi_pipeline.sim.tasks.buttons import PRESS_TCP_ABOVE_TOP
 # A TCP this far above the cap top has left the home pose (~25 cm) for the table: the expert
 # hovers at 8 cm before it presses, the other arm stays home.
 WENT_DOWN_M = 0.12
+WENT_DOWN_Z = WENT_DOWN_M + buttons.cap_top_z()  # world height of that line (the housing is fixed)
 
 # 4 mm deeper than the nominal press so the cap ends past the 8 mm 'pressed' depth.
 PRESS_TCP_Z = PRESS_TCP_ABOVE_TOP - 0.004
@@ -59,9 +60,8 @@ class PressButton(Task):
     def after_step(self, data) -> None:
         self.press.update(data)
         if self.went_down is None:
-            low = WENT_DOWN_M + buttons.cap_top_z()
             self.went_down = next(
-                (a for a in ("left", "right") if data.site(tcp_site(a)).xpos[2] < low), None
+                (a for a in ("left", "right") if data.site(tcp_site(a)).xpos[2] < WENT_DOWN_Z), None
             )
 
     def outcome(self) -> dict:
