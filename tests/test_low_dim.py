@@ -207,6 +207,23 @@ def test_estimate_env_state_trains_on_it_and_eval_feeds_only_the_cameras(lowdim,
         )
 
 
+def test_flat_estimator_run_records_its_readout_and_needs_positions(lowdim, tmp_path):
+    from pvi_pipeline.evaluation.runtime import RunPolicy
+    from pvi_pipeline.models.action_head import FlatEnvStateEstimator
+    from pvi_pipeline.training.run import read_record
+
+    _, cache, _ = lowdim
+    run = _train(cache, tmp_path / "flat", estimate_env_state=True, vl_positions=True, env_estimator="flat",
+                 steps=1, checkpoint_every=1)
+    head = read_record(run).head
+    assert head["env_estimator"] == "flat" and head["env_state_estimate"] == 3 and head["vl_positions"] > 0
+    estimator = RunPolicy.from_run(run, action_steps=4, sample_steps=2).policy.env_estimator
+    assert isinstance(estimator, FlatEnvStateEstimator) and estimator.positions == head["vl_positions"]
+    for flags in ({"estimate_env_state": True}, {"vl_positions": True}):
+        with pytest.raises(ValueError, match="needs --estimate-env-state and --vl-positions"):
+            TrainConfig(caches=[str(cache)], method="base", out=str(tmp_path / "x"), env_estimator="flat", **flags)
+
+
 def test_dataset_without_env_state_trains_vision_only_and_env_state_is_refused(tmp_path):
     from pvi_pipeline.cache import CacheLoader, CacheStore
     from pvi_pipeline.data.lerobot import load_episode, open_dataset

@@ -227,3 +227,27 @@ def test_env_state_estimate_is_fed_with_the_state_and_trained_against_the_target
     assert actions.shape == (2, 16, 14) and torch.isfinite(actions).all()
     with pytest.raises(ValueError, match="env_state_estimate"):
         ActionHeadConfig.preset("tiny", env_state_dim=30, env_state_estimate=30)
+
+
+def test_flat_env_estimator_reads_each_token_in_its_position_slot():
+    batch = make_batch(vl_tokens=6)  # row 1 has two tokens of left padding
+    head = tiny_head(env_state_estimate=3, env_estimator="flat", vl_positions=8).eval()
+    tokens, real = batch["vl_embs"], batch["vl_mask"]
+    with torch.no_grad():
+        padded = head.env_estimator(tokens, real)
+        unpadded = head.env_estimator(tokens[1:, 2:], None)  # row 1's real tokens alone
+        shifted = torch.cat([torch.zeros(1, 1, 64), tokens[1:, 2:]], dim=1)  # one slot later
+        moved = head.env_estimator(shifted, None)
+    torch.testing.assert_close(padded[1:], unpadded)
+    assert not torch.allclose(moved, unpadded)  # a token's slot, not only its value, is read
+    # it is one linear map of the slots: zero tokens read as its bias
+    with torch.no_grad():
+        torch.testing.assert_close(head.env_estimator(torch.zeros(1, 8, 64), None)[0], head.env_estimator.linear.bias)
+    env = torch.randn(2, 3, generator=torch.Generator().manual_seed(5))
+    loss, metrics = head.train().loss({**batch, "environment_state": env})
+    loss.backward()
+    assert head.env_estimator.linear.weight.grad.abs().sum() > 0 and metrics["env_estimate_mse"] > 0
+    with pytest.raises(ValueError, match="'flat' places the tokens by vl_positions"):
+        ActionHeadConfig.preset("tiny", env_state_estimate=3, env_estimator="flat")
+    with pytest.raises(ValueError, match="env_estimator must be"):
+        ActionHeadConfig.preset("tiny", env_estimator="mean")

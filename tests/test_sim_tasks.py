@@ -52,6 +52,20 @@ def test_expert_succeeds_and_replay_is_bit_exact(envs, task):
         np.testing.assert_array_equal(env.data.qpos, qpos)
 
 
+def test_transfer_cube_outcome_says_how_far_the_right_arm_got(envs):
+    env = envs["transfer_cube"]
+    assert rollout_expert("transfer_cube", 0, env=env)[1]
+    assert env.task.outcome() == {"reached_cube": True, "lifted_cube": True}
+    task = env.task
+    original = task.plan
+    task.plan = lambda data: Plan(left=original(data).left, right=[])  # the right arm stays home
+    try:
+        assert not rollout_expert("transfer_cube", 0, env=env)[1]
+    finally:
+        task.plan = original
+    assert task.outcome() == {"reached_cube": False, "lifted_cube": False}
+
+
 def test_press_then_pick_needs_the_press(envs):
     # Negative control of the memory task: the right arm lifts the cube but the left arm never
     # presses. The lift alone must be scored a failure.

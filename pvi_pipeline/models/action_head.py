@@ -77,7 +77,9 @@ class FlowMatchingActionHead(nn.Module):
         else:
             self.vlln = nn.Identity()
             self.vl_self_attention = nn.Identity()
-        if cfg.env_state_estimate:
+        if cfg.env_state_estimate and cfg.env_estimator == "flat":
+            self.env_estimator = FlatEnvStateEstimator(cfg.backbone_embedding_dim, cfg.env_state_estimate, cfg.vl_positions)
+        elif cfg.env_state_estimate:
             self.env_estimator = EnvStateEstimator(cfg.backbone_embedding_dim, cfg.env_state_estimate)
         if cfg.vl_positions:
             self.vl_position_embedding = nn.Embedding(cfg.vl_positions, cfg.backbone_embedding_dim)
@@ -135,14 +137,11 @@ class FlowMatchingActionHead(nn.Module):
     def vl_position_ids(self, vl_embs: Tensor, real: Tensor | None) -> Tensor:
         """[B, S] long: each token's index counted from the first real one (the VLM pads on the
         left, so an image token keeps its index whatever the instruction's length)."""
-        B, S = vl_embs.shape[:2]
-        if S > self.cfg.vl_positions:
+        if vl_embs.shape[1] > self.cfg.vl_positions:
             raise ValueError(
-                f"batch['vl_embs'] has {S} tokens; the head has vl_positions={self.cfg.vl_positions}"
+                f"batch['vl_embs'] has {vl_embs.shape[1]} tokens; the head has vl_positions={self.cfg.vl_positions}"
             )
-        if real is None:
-            return torch.arange(S, device=vl_embs.device).expand(B, S)
-        return (real.long().cumsum(-1) - 1).clamp(min=0)
+        return real_token_positions(vl_embs, real)
 
     def process_vl(self, vl_embs: Tensor, vl_mask: Tensor | None, real: Tensor | None = None) -> Tensor:
         """vlln (+ position embeddings) + vl_self_attention: [B, S, Dvl] -> [B, S, Dvl]. No grad
@@ -310,6 +309,34 @@ class EnvStateEstimator(nn.Module):
         pad = None if real is None else ~real
         pooled, _ = self.attention(query, tokens, tokens, key_padding_mask=pad, need_weights=False)
         return self.mlp(pooled[:, 0])
+
+
+class FlatEnvStateEstimator(nn.Module):
+    """[B, S, D] VL tokens -> [B, E]: one linear map of all `positions` token slots, each real token
+    in the slot of its position (the linear probe's readout: attention pooling averages the
+    tokens, while the object's place is in which token holds it)."""
+
+    def __init__(self, width: int, out_dim: int, positions: int):
+        super().__init__()
+        self.positions = positions
+        self.linear = nn.Linear(positions * width, out_dim)
+
+    def forward(self, tokens: Tensor, real: Tensor | None = None) -> Tensor:
+        B, S, D = tokens.shape
+        if S > self.positions:
+            raise ValueError(f"the estimator reads {self.positions} token slots; got {S} tokens")
+        ids = real_token_positions(tokens, real)[..., None].expand(B, S, D)
+        real_tokens = tokens if real is None else tokens * real[..., None].to(tokens.dtype)
+        slots = tokens.new_zeros(B, self.positions, D).scatter_add(1, ids, real_tokens)  # padding adds 0
+        return self.linear(slots.flatten(1))
+
+
+def real_token_positions(tokens: Tensor, real: Tensor | None) -> Tensor:
+    """[B, S] long: each token's index counted from the first real one (padding: 0)."""
+    B, S = tokens.shape[:2]
+    if real is None:
+        return torch.arange(S, device=tokens.device).expand(B, S)
+    return (real.long().cumsum(-1) - 1).clamp(min=0)
 
 
 def _check_width(name: str, x: Tensor, expected: int, ndim: int) -> None:

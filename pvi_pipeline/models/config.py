@@ -38,6 +38,10 @@ class ActionHeadConfig:
     # needs no environment state at inference: a vision-only policy. 0: none.
     env_state_estimate: int = 0
     env_estimate_weight: float = 1.0
+    # The estimator's readout: "attention" (one learned query pools the tokens, then an MLP) or
+    # "flat" (one linear map of every token slot, placed by vl_positions: the readout of the
+    # linear probe that finds the objects in the cached tokens; needs vl_positions).
+    env_estimator: str = "attention"
 
     # Widths. input_embedding_dim must equal the DiT inner width (heads x head_dim).
     hidden_size: int = 1024  # DiT output width = action-decoder input width
@@ -113,6 +117,10 @@ class ActionHeadConfig:
                 f"{self.env_state_dim} + {self.env_state_estimate}) must lie in [state_dim, max_state_dim "
                 f"= {self.max_state_dim}]: the environment state shares the padded state vector"
             )
+        if self.env_estimator not in ("attention", "flat"):
+            raise ValueError(f"ActionHeadConfig: env_estimator must be 'attention' or 'flat', got {self.env_estimator!r}")
+        if self.env_estimator == "flat" and self.env_state_estimate and not self.vl_positions:
+            raise ValueError("ActionHeadConfig: env_estimator 'flat' places the tokens by vl_positions; set it")
         if self.vl_positions < 0:
             raise ValueError(f"ActionHeadConfig: vl_positions must be >= 0, got {self.vl_positions}")
         if self.action_horizon > self.max_seq_len:

@@ -108,6 +108,12 @@ class TrainConfig(_Strict):
         "cached value, so the policy needs no environment state at inference (vision only). A "
         "fine-tune inherits its base's head.",
     )
+    env_estimator: Literal["attention", "flat"] = Field(
+        "attention",
+        description="With estimate_env_state, the estimator's readout of the VL tokens: 'attention' "
+        "(a learned query pools them, then an MLP) or 'flat' (one linear map of every token slot, "
+        "as the linear probe reads them; needs vl_positions).",
+    )
     vl_positions: bool = Field(
         False,
         description="A base run's head adds learned position embeddings to the VL tokens (one per "
@@ -158,6 +164,10 @@ class TrainConfig(_Strict):
             raise ValueError(
                 "--estimate-env-state predicts the environment state the policy would otherwise read; "
                 "--env-state feeds the true one: pick one"
+            )
+        if self.env_estimator == "flat" and not (self.estimate_env_state and self.vl_positions):
+            raise ValueError(
+                "--env-estimator flat reads the tokens by position: it needs --estimate-env-state and --vl-positions"
             )
         if self.focus_frames is not None and not 0 <= self.focus_frames[0] < self.focus_frames[1]:
             raise ValueError(f"--focus-frames {self.focus_frames}: need 0 <= start < end")

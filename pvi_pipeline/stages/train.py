@@ -93,6 +93,13 @@ def command(
         "policy with privileged supervision in training. Measured on press_button: "
         "docs/results.md §2.",
     ),
+    env_estimator: str = typer.Option(
+        "attention",
+        "--env-estimator",
+        help="With --estimate-env-state: how the estimator reads the VL tokens. attention: a learned "
+        "query pools them, then an MLP. flat: one linear map of every token slot (the linear probe's "
+        "readout; needs --vl-positions). Measured on transfer_cube: docs/results.md §2.",
+    ),
     vl_positions: bool = typer.Option(
         False,
         "--vl-positions",
@@ -153,6 +160,7 @@ def command(
             freeze_projector=freeze_projector,
             aux_positions=resolve_aux_positions(method, aux_positions),
             estimate_env_state=estimate_env_state,
+            env_estimator=env_estimator,
             vl_positions=vl_positions,
             focus_frames=parse_frame_range(focus_frames) if focus_frames else None,
             focus_repeat=focus_repeat,

@@ -260,7 +260,8 @@ def _resolve_env_state(cfg: TrainConfig, stores, base: BaseRef, head_cfg: dict) 
         env_dim = _cache_env_state(stores, head_cfg) if cfg.env_state else 0
         why = "--estimate-env-state (its training target)"
         estimate = _cache_env_state(stores, head_cfg, why) if cfg.estimate_env_state else 0
-        return head_cfg | {"env_state_dim": env_dim, "env_state_estimate": estimate}
+        estimator = {"env_estimator": cfg.env_estimator} if estimate else {}
+        return head_cfg | {"env_state_dim": env_dim, "env_state_estimate": estimate} | estimator
     base_dim = int(head_cfg.get("env_state_dim", 0))
     if cfg.env_state and not base_dim:
         raise UserError(

@@ -37,7 +37,8 @@ def run_summary(
     vlm = "VLM tokens" + (" (+ learned positions)" if head.get("vl_positions") else "")
     inputs = ["state", vlm] + (["environment_state"] if head.get("env_state_dim") else []) + list(record.aux)
     if head.get("env_state_estimate"):
-        inputs.append("environment_state estimated from the VLM tokens (its MSE added to the loss)")
+        readout = head.get("env_estimator", "attention")
+        inputs.append(f"environment_state estimated from the VLM tokens ({readout} readout, its MSE added to the loss)")
     start = f"resuming at step {resume_step}" if resume_step else "from step 0"
     base = f", init {cfg.init}" if cfg.init else ""
     threads = f", {torch.get_num_threads()} threads" if device.type == "cpu" else ""

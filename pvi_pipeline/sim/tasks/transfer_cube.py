@@ -50,13 +50,20 @@ class TransferCube(Task):
         return {"box": np.array([xy[0], xy[1], CUBE_HALF, 1, 0, 0, 0])}
 
     def reset_episode(self) -> None:
+        self.right_touched = False  # a right finger reached the cube at some step
         self.right_carried = False  # the right gripper held the cube in the air at some step
         self.left_hold = Streak()
 
     def after_step(self, data) -> None:
         pairs = self.contacts(data)
+        self.right_touched |= self.near(data, ["box"], fingers("right"), ON_GEOM)
         self.right_carried |= self.in_air(data, pairs) and self.grasped(data, ["box"], "right")
         self.left_hold.update(self.handed_over(data, pairs))
+
+    def outcome(self) -> dict:
+        """How far a failure got: the right hand reached the cube, then lifted it (the handover
+        is the rest of success)."""
+        return {"reached_cube": self.right_touched, "lifted_cube": self.right_carried}
 
     def in_air(self, data, pairs) -> bool:
         return data.body("box").xpos[2] > LIFT_Z and not self.touching(data, ["box"], [TABLE_GEOM], pairs)
