@@ -1,12 +1,14 @@
 """Closed-loop competence of base policies, against each task's chance floor, through the real CLI.
 
-Per task: `demos` -> `extract` (VLM features only: a base policy reads nothing else) -> two base
-runs on the same cache, one in low-dim mode (`--env-state`: proprio + object poses) and one from
-the cached visual features alone -> `eval` of each on held-out seeds. Every stage is the command
-a user types, so a killed run continues where it stopped when re-run with the same arguments.
+Per task: `demos` -> `extract` (VLM features only: a base policy reads nothing else) -> base runs
+on the same cache, one per mode (MODES: low-dim reads the true object poses, vision and vision-est
+only the cameras) -> `eval` of each on held-out seeds. Every stage is the command a user types, so
+a killed run continues where it stopped when re-run with the same arguments.
 
     python bench/bench_competence.py --out competence_out            # the docs/results.md table
     python bench/bench_competence.py --out /tmp/c --episodes 10 --steps 200 --rollouts 5   # smoke
+    python bench/bench_competence.py --out c --tasks press_button --modes vision-est --steps 6000 \
+        --anchor-stride 2 --seed 1 --eval-seed 100000     # one row of docs/results.md §2
 
 Writes OUT/competence.json and OUT/competence.md (the table with Wilson intervals, the floor beside
 every row, and each stage's wall time) and prints the table.
@@ -25,7 +27,16 @@ from pvi_pipeline.evaluation.config import DEFAULT_TEMPORAL_ENSEMBLE, ENSEMBLE_A
 from pvi_pipeline.evaluation.wilson import wilson_interval
 from pvi_pipeline.sim.floors import chance_floor, format_floor
 
-MODES = {"low-dim": ["--env-state"], "vision": []}
+# low-dim: proprio + the true object poses; vision: proprio + the cached VLM tokens; vision-est:
+# the same inputs, the head estimating the object poses from the tokens (privileged supervision in
+# training only) with learned token positions: the best vision recipe of docs/results.md §2.
+MODES = {
+    "low-dim": ["--env-state"],
+    "vision": [],
+    "vision-est": ["--estimate-env-state", "--vl-positions", "--env-estimator", "flat"],
+}
+# press_button chooses its arm at the first anchors, where both arms are at home: oversample them.
+FOCUS = {"press_button": ["--focus-frames", "0:4", "--focus-repeat", "16"]}
 
 
 def cli(*argv: str) -> float:
@@ -47,18 +58,21 @@ def run_task(task: str, args, out: Path) -> list[dict]:
     wall = {
         "demos": cli("demos", "--task", task, "--episodes", str(args.episodes), "--seed", "0",
                      "--image-size", args.image_size, "--out", str(data)),
-        "extract": cli("extract", "--dataset", str(data), "--out", str(cache), "--vlm", "vlm-tiny"),
+        "extract": cli("extract", "--dataset", str(data), "--out", str(cache), "--vlm", "vlm-tiny",
+                       "--anchor-stride", str(args.anchor_stride)),
     }  # fmt: skip
     rows = []
     for mode, flags in MODES.items():
         if mode not in args.modes:
             continue
-        run, ev = out / "runs" / f"{task}-{mode}", out / "evals" / f"{task}-{mode}{eval_suffix(args)}"
+        name = f"{task}-{mode}" + (f"-s{args.seed}" if args.seed else "")
+        run, ev = out / "runs" / name, out / "evals" / f"{name}{eval_suffix(args)}"
+        flags = flags + FOCUS.get(task, []) if mode == "vision-est" else flags
         train_s = cli("train", "--cache", str(cache), "--method", "base", "--out", str(run), *flags,
                       "--steps", str(args.steps), "--batch-size", str(args.batch_size), "--lr", str(args.lr),
-                      "--checkpoint-every", str(args.steps), "--seed", "0", "--threads", str(args.threads),
+                      "--checkpoint-every", str(args.steps), "--seed", str(args.seed), "--threads", str(args.threads),
                       *(["--resume"] if run.exists() else []))  # fmt: skip
-        eval_s = cli("eval", "--run", str(run), "--task", task, "--episodes", str(args.rollouts),
+        eval_s = cli("eval", "--run", str(run), "--task", task, "--episodes", str(args.rollouts), "--seed", str(args.eval_seed),
                      "--workers", str(args.workers), "--videos", "2", "--out", str(ev),
                      "--action-steps", str(args.action_steps),
                      "--temporal-ensemble", str(args.temporal_ensemble) if args.temporal_ensemble else "off")  # fmt: skip
@@ -67,7 +81,8 @@ def run_task(task: str, args, out: Path) -> list[dict]:
         rows.append({
             "task": task, "mode": mode, "successes": k, "rollouts": n, "wilson95": [lo, hi],
             "floor": chance_floor(task), "wall_s": {**wall, "train": train_s, "eval": eval_s},
-            "run": str(run), "eval": str(ev), "exec": exec_label(args),
+            "run": str(run), "eval": str(ev), "exec": exec_label(args), "seed": args.seed,
+            "eval_seed": args.eval_seed, "steps": args.steps,
         })  # fmt: skip
     return rows
 
@@ -75,9 +90,10 @@ def run_task(task: str, args, out: Path) -> list[dict]:
 def eval_suffix(args) -> str:
     # The first tables were evaluated at 8 steps without averaging, into evals/TASK-MODE: another
     # setting gets its own folder, so a re-run never mixes rollouts of two settings.
-    if args.action_steps == 8 and not args.temporal_ensemble:
+    if args.action_steps == 8 and not args.temporal_ensemble and not args.eval_seed:
         return ""
-    return f"-a{args.action_steps}" + (f"-te{args.temporal_ensemble:g}" if args.temporal_ensemble else "")
+    suffix = f"-a{args.action_steps}" + (f"-te{args.temporal_ensemble:g}" if args.temporal_ensemble else "")
+    return suffix + (f"-e{args.eval_seed}" if args.eval_seed else "")
 
 
 def exec_label(args) -> str:
@@ -91,14 +107,14 @@ def merge_rows(path: Path, rows: list[dict]) -> list[dict]:
     old = json.loads(path.read_text())["rows"] if path.is_file() else []
     for r in old:  # rows written before the column existed were all evaluated at 8 steps
         r.setdefault("exec", "8 steps")
-    key = lambda r: (r["task"], r["mode"], r["exec"])  # noqa: E731
+    key = lambda r: (r["task"], r["mode"], r["exec"], r.get("seed", 0), r.get("eval_seed", 0))  # noqa: E731
     new = {key(r) for r in rows}
     return [r for r in old if key(r) not in new] + rows
 
 
 def table(rows: list[dict]) -> str:
     lines = [
-        "| task | policy | chunk execution | success | 95 % Wilson | chance floor (zero+random+jitter) | "
+        "| task | policy | chunk execution; eval seeds | success | 95 % Wilson | chance floor (zero+random+jitter) | "
         "above floor | wall s (demos / extract / train / eval) |",
         "|---|---|---|---|---|---|---|---|",
     ]
@@ -108,7 +124,8 @@ def table(rows: list[dict]) -> str:
         above = "n/a" if floor is None else ("yes" if lo > floor["wilson95_upper"] else "no")
         w = r["wall_s"]
         lines.append(
-            f"| {r['task']} | base, {r['mode']} | {r['exec']} | {r['successes']}/{r['rollouts']} "
+            f"| {r['task']} | base, {r['mode']} ({r.get('steps', 4000)} steps, seed {r.get('seed', 0)}) | "
+            f"{r['exec']}; seeds 2^30+{r.get('eval_seed', 0)}… | {r['successes']}/{r['rollouts']} "
             f"({100 * r['successes'] / r['rollouts']:.0f} %) | [{100 * lo:.0f}, {100 * hi:.0f}] % | "
             f"{format_floor(floor)} | {above} | "
             f"{w['demos']:.0f} / {w['extract']:.0f} / {w['train']:.0f} / {w['eval']:.0f} |"
@@ -120,10 +137,16 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, default=Path("competence_out"))
     ap.add_argument("--tasks", default="press_button,transfer_cube")
-    ap.add_argument("--modes", default="low-dim,vision")
+    ap.add_argument("--modes", default="low-dim,vision,vision-est")
     ap.add_argument("--episodes", type=int, default=100, help="demos per task")
     ap.add_argument("--image-size", default="96x128")
     ap.add_argument("--steps", type=int, default=4000)
+    ap.add_argument("--seed", type=int, default=0, help="training seed (a run folder per seed)")
+    ap.add_argument(
+        "--eval-seed", type=int, default=0,
+        help="eval's base seed: rollouts use 2^30 + SEED + k, never a demo seed",
+    )  # fmt: skip
+    ap.add_argument("--anchor-stride", type=int, default=1, help="extract: one sample every K frames")
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--rollouts", type=int, default=50)

@@ -1,5 +1,7 @@
 """sim tasks: registry, strict success checks, scripted experts and bit-exact replay."""
 
+import json
+
 import mujoco
 import numpy as np
 import pytest
@@ -55,7 +57,8 @@ def test_expert_succeeds_and_replay_is_bit_exact(envs, task):
 def test_transfer_cube_outcome_says_how_far_the_right_arm_got(envs):
     env = envs["transfer_cube"]
     assert rollout_expert("transfer_cube", 0, env=env)[1]
-    assert env.task.outcome() == {"reached_cube": True, "lifted_cube": True}
+    # through JSON, as eval records it (numpy bools would not serialize)
+    assert json.loads(json.dumps(env.task.outcome())) == {"reached_cube": True, "lifted_cube": True}
     task = env.task
     original = task.plan
     task.plan = lambda data: Plan(left=original(data).left, right=[])  # the right arm stays home
@@ -63,7 +66,7 @@ def test_transfer_cube_outcome_says_how_far_the_right_arm_got(envs):
         assert not rollout_expert("transfer_cube", 0, env=env)[1]
     finally:
         task.plan = original
-    assert task.outcome() == {"reached_cube": False, "lifted_cube": False}
+    assert json.loads(json.dumps(task.outcome())) == {"reached_cube": False, "lifted_cube": False}
 
 
 def test_press_then_pick_needs_the_press(envs):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
@@ -65,10 +65,18 @@ class TrainConfig(_Strict):
     # inherit it.
     vl_positions: bool = False
     estimate_env_state: bool = False
+    env_estimator: Literal["attention", "flat"] = "attention"  # `train --env-estimator`
     later_fields: ClassVar[frozenset[str]] = frozenset(
-        {"focus_frames", "focus_repeat", "vl_positions", "estimate_env_state"}
+        {"focus_frames", "focus_repeat", "vl_positions", "estimate_env_state", "env_estimator"}
     )
-    head_fields: ClassVar[tuple[str, ...]] = ("vl_positions", "estimate_env_state")
+    head_fields: ClassVar[tuple[str, ...]] = ("vl_positions", "estimate_env_state", "env_estimator")
+
+    @model_validator(mode="after")
+    def _flat_estimator_needs_positions(self) -> TrainConfig:
+        # Refused here, before any demos are recorded, rather than at the base's train step.
+        if self.env_estimator == "flat" and not (self.estimate_env_state and self.vl_positions):
+            raise ValueError("env_estimator 'flat' needs estimate_env_state and vl_positions")
+        return self
 
 
 class RunConfig(_Strict):
@@ -145,7 +153,7 @@ class ExperimentConfig(_Strict):
     @model_validator(mode="after")
     def _head_settings_belong_to_the_base(self) -> ExperimentConfig:
         for name in TrainConfig.head_fields:
-            if getattr(self.finetune, name):
+            if getattr(self.finetune, name) != TrainConfig.model_fields[name].default:
                 raise ValueError(
                     f"finetune.{name}: it shapes the base run's head (set base.{name}); fine-tunes inherit it"
                 )

@@ -132,6 +132,7 @@ def plan_experiment(cfg: ExperimentConfig, root: Path, scheduler: str | None = N
             flags += ["--focus-frames", f"{start}:{end}", "--focus-repeat", str(tc.focus_repeat)]
         flags += ["--vl-positions"] if tc.vl_positions else []
         flags += ["--estimate-env-state"] if tc.estimate_env_state else []
+        flags += ["--env-estimator", tc.env_estimator] if tc.env_estimator != "attention" else []
         return flags + (["--env-state"] if tc.env_state else [])
 
     def base_for(cache: Path) -> Path:
