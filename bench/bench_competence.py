@@ -63,7 +63,7 @@ def run_task(task: str, args, out: Path) -> list[dict]:
     }  # fmt: skip
     rows = []
     for mode, flags in MODES.items():
-        if mode not in args.modes:
+        if mode not in args.modes.split(","):  # not a substring test: "vision" is in "vision-est"
             continue
         name = f"{task}-{mode}" + (f"-s{args.seed}" if args.seed else "")
         run, ev = out / "runs" / name, out / "evals" / f"{name}{eval_suffix(args)}"

@@ -2,7 +2,7 @@
 at rest) against the sim's truth, on held-out eval seeds 2**30 + SEED + k. Prints the mean |error|
 per field and how many seeds are within 1 and 2 cm in xy.
 
-    python est_reset.py RUN TASK N [SEED]      # e.g. runs/tc-est-vlpos-flat transfer_cube 20 0
+    python est_reset.py RUN CACHE TASK N [SEED]   # CACHE: the run's (its environment_state stats)
 """
 
 import sys
@@ -10,16 +10,17 @@ import sys
 import numpy as np
 import torch
 
+from pvi_pipeline.cache.store import CacheStore
 from pvi_pipeline.data.stats import unnormalize
 from pvi_pipeline.evaluation.runtime import RunPolicy
 from pvi_pipeline.schemas import keys
 from pvi_pipeline.sim import make_env
 
-run, task, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
-seed0 = int(sys.argv[4]) if len(sys.argv) > 4 else 0
+run, cache, task, n = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+seed0 = int(sys.argv[5]) if len(sys.argv) > 5 else 0
 pol = RunPolicy.from_run(run, action_steps=4, ensemble=0.01)
 head = pol.policy
-stats = pol.stats["environment_state"]
+stats = CacheStore.open(cache).stats["environment_state"]  # an estimating run keeps no env stats
 env = make_env(task, image_size=(96, 128))
 errs = []
 for k in range(n):
