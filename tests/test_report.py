@@ -57,11 +57,15 @@ def test_report_from_two_eval_dirs(two_evals, tmp_path):
     report = build_report([zero, expert], tmp_path / "report", baseline="zero")
     text = report.read_text()
     assert "| Task | zero | expert |" in text
-    rows = {line.split("|")[1].strip(): line for line in text.splitlines() if line.startswith("|")}
+    success_table, _, outcome_table = text.partition("## Task outcomes beside success")
+    rows = {line.split("|")[1].strip(): line for line in success_table.splitlines() if line.startswith("|")}
     expert_rate = json.loads((expert / "eval_info.json").read_text())["overall"]["pc_success"]
     assert "`transfer_cube`" in rows
     lo, hi = wilson_interval(0, 2)
     assert f"0.0 [{100 * lo:.0f}–{100 * hi:.0f}] (0/2)" in rows["`transfer_cube`"]
+    # transfer_cube's stage outcomes get their own table: the zero policy never reaches the cube
+    reached = [line for line in outcome_table.splitlines() if "| reached_cube |" in line]
+    assert len(reached) == 1 and "(0/2)" in reached[0] and "(2/2)" in reached[0]
     assert f"{expert_rate:.1f}" in rows["**Average success**"]
     assert f"{expert_rate - 0.0:+.2f}" in rows["Δ vs. zero (pp)"]
     assert "![success per task](success.png)" in text
