@@ -67,7 +67,8 @@ def run_task(task: str, args, out: Path) -> list[dict]:
             continue
         name = f"{task}-{mode}" + (f"-s{args.seed}" if args.seed else "")
         run, ev = out / "runs" / name, out / "evals" / f"{name}{eval_suffix(args)}"
-        flags = flags + FOCUS.get(task, []) if mode == "vision-est" else flags
+        if mode == "vision-est":
+            flags = flags + FOCUS.get(task, [])
         train_s = cli("train", "--cache", str(cache), "--method", "base", "--out", str(run), *flags,
                       "--steps", str(args.steps), "--batch-size", str(args.batch_size), "--lr", str(args.lr),
                       "--checkpoint-every", str(args.steps), "--seed", str(args.seed), "--threads", str(args.threads),
@@ -81,8 +82,7 @@ def run_task(task: str, args, out: Path) -> list[dict]:
         rows.append({
             "task": task, "mode": mode, "successes": k, "rollouts": n, "wilson95": [lo, hi],
             "floor": chance_floor(task), "wall_s": {**wall, "train": train_s, "eval": eval_s},
-            "run": str(run), "eval": str(ev), "exec": exec_label(args), "seed": args.seed,
-            "eval_seed": args.eval_seed, "steps": args.steps,
+            "run": str(run), "eval": str(ev), "exec": exec_label(args),
         })  # fmt: skip
     return rows
 
@@ -107,9 +107,14 @@ def merge_rows(path: Path, rows: list[dict]) -> list[dict]:
     old = json.loads(path.read_text())["rows"] if path.is_file() else []
     for r in old:  # rows written before the column existed were all evaluated at 8 steps
         r.setdefault("exec", "8 steps")
-    key = lambda r: (r["task"], r["mode"], r["exec"], r.get("seed", 0), r.get("eval_seed", 0))  # noqa: E731
+    key = lambda r: (r["task"], r["mode"], r["exec"], setting(r, "seed"), setting(r, "eval_seed"))  # noqa: E731
     new = {key(r) for r in rows}
     return [r for r in old if key(r) not in new] + rows
+
+
+def setting(row: dict, name: str) -> int:
+    """A row's command-line setting; rows written before --seed and --eval-seed existed used 0."""
+    return row.get("args", {}).get(name, 0)
 
 
 def table(rows: list[dict]) -> str:
@@ -124,8 +129,8 @@ def table(rows: list[dict]) -> str:
         above = "n/a" if floor is None else ("yes" if lo > floor["wilson95_upper"] else "no")
         w = r["wall_s"]
         lines.append(
-            f"| {r['task']} | base, {r['mode']} ({r.get('steps', 4000)} steps, seed {r.get('seed', 0)}) | "
-            f"{r['exec']}; seeds 2^30+{r.get('eval_seed', 0)}… | {r['successes']}/{r['rollouts']} "
+            f"| {r['task']} | base, {r['mode']} ({setting(r, 'steps')} steps, seed {setting(r, 'seed')}) | "
+            f"{r['exec']}; seeds 2^30+{setting(r, 'eval_seed')}… | {r['successes']}/{r['rollouts']} "
             f"({100 * r['successes'] / r['rollouts']:.0f} %) | [{100 * lo:.0f}, {100 * hi:.0f}] % | "
             f"{format_floor(floor)} | {above} | "
             f"{w['demos']:.0f} / {w['extract']:.0f} / {w['train']:.0f} / {w['eval']:.0f} |"

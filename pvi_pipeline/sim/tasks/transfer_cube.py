@@ -63,11 +63,13 @@ class TransferCube(Task):
     def outcome(self) -> dict:
         """How far a failure got: the right hand reached the cube, then lifted it (the handover
         is the rest of success)."""
-        # bool(): the latches are numpy bools, and eval writes outcomes as JSON
-        return {"reached_cube": bool(self.right_touched), "lifted_cube": bool(self.right_carried)}
+        return {"reached_cube": self.right_touched, "lifted_cube": self.right_carried}
 
     def in_air(self, data, pairs) -> bool:
-        return data.body("box").xpos[2] > LIFT_Z and not self.touching(data, ["box"], [TABLE_GEOM], pairs)
+        # bool(): a numpy comparison would make the lifted latch a numpy bool, which eval's JSON
+        # outcome cannot hold
+        high = bool(data.body("box").xpos[2] > LIFT_Z)
+        return high and not self.touching(data, ["box"], [TABLE_GEOM], pairs)
 
     def handed_over(self, data, pairs) -> bool:
         """The end state: the left gripper alone holds the cube in the air."""
