@@ -2,13 +2,23 @@
 
 from __future__ import annotations
 
+import errno
 import importlib
 import os
 import sys
+import traceback
 
 import typer
 
-from pvi_pipeline.errors import PREEMPTED_EXIT_CODE, USER_ERROR_EXIT_CODE, Preempted, UserError
+from pvi_pipeline.errors import (
+    FAILED_EXIT_CODE,
+    INTERNAL_ERROR_EXIT_CODE,
+    PREEMPTED_EXIT_CODE,
+    USER_ERROR_EXIT_CODE,
+    PartialFailure,
+    Preempted,
+    UserError,
+)
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -23,7 +33,12 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    # Plain help text: rich markup would swallow "[tensorboard]"-style brackets in option help.
+    rich_markup_mode=None,
+    context_settings={"max_content_width": 100, "terminal_width": 100},
 )
+# `--help` fits 100 columns whatever the terminal says (rich reads this when it renders help).
+os.environ.setdefault("TERMINAL_WIDTH", "100")
 
 # (command name, module under pvi_pipeline.stages). One line per stage.
 COMMANDS: list[tuple[str, str]] = [
@@ -51,12 +66,68 @@ def _register() -> None:
 _register()
 
 
-def main() -> None:
+# OSErrors that come from the user's environment (permissions, a full disk, a path of the wrong
+# kind), not from a bug: one line naming the path, exit code 2.
+_ENVIRONMENT_ERRNOS = {
+    errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOSPC, errno.EDQUOT, errno.ENOTDIR,
+    errno.EISDIR, errno.EEXIST, errno.ENOENT, errno.ENAMETOOLONG, errno.EMFILE,
+}
+
+
+# typer >= 0.20 vendors click (typer._click); take its classes from typer's own public ones.
+_CLICK_EXCEPTION = next(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
+
+
+def _error(kind: str, message: str, color: str) -> None:
+    typer.secho(f"{kind}: {message}", fg=color, err=True)
+
+
+def run(argv: list[str] | None = None) -> int:
+    """Run the CLI on `argv` (default: sys.argv[1:]) and return its exit code (errors.py's table).
+
+    User errors, pre-emption and partial failures print one line; only an internal error (a bug)
+    prints a traceback.
+    """
     try:
-        app()
+        rc = app(args=argv, standalone_mode=False)
+        return rc if isinstance(rc, int) else 0
+    except typer.Exit as err:
+        return err.exit_code
+    except _CLICK_EXCEPTION as err:  # a bad flag: click's usage message, exit code 2
+        err.show()
+        return err.exit_code
+    except (typer.Abort, KeyboardInterrupt):
+        _error("interrupted", "stopped by Ctrl-C; re-run the same command to continue", typer.colors.YELLOW)
+        return 130
     except UserError as err:
-        typer.secho(f"error: {err}", fg=typer.colors.RED, err=True)
-        sys.exit(USER_ERROR_EXIT_CODE)
+        _error("error", str(err), typer.colors.RED)
+        return USER_ERROR_EXIT_CODE
+    except PartialFailure as err:
+        _error("failed", str(err), typer.colors.RED)
+        return FAILED_EXIT_CODE
     except Preempted as err:
-        typer.secho(f"pre-empted: {err}", fg=typer.colors.YELLOW, err=True)
-        sys.exit(PREEMPTED_EXIT_CODE)
+        _error("pre-empted", str(err), typer.colors.YELLOW)
+        return PREEMPTED_EXIT_CODE
+    except OSError as err:
+        if err.errno not in _ENVIRONMENT_ERRNOS:
+            return _internal(err)
+        where = err.filename if err.filename else ""
+        text = f"{where}: {err.strerror or err}" if where else str(err)
+        _error("error", text, typer.colors.RED)
+        return USER_ERROR_EXIT_CODE
+    except Exception as err:  # noqa: BLE001 - the last resort: a bug, shown with its traceback
+        return _internal(err)
+
+
+def _internal(err: BaseException) -> int:
+    traceback.print_exception(err)
+    _error(
+        "internal error",
+        f"{type(err).__name__}: {err} (a bug in pvi-pipeline; please report it with the traceback above)",
+        typer.colors.RED,
+    )
+    return INTERNAL_ERROR_EXIT_CODE
+
+
+def main() -> None:
+    sys.exit(run())
