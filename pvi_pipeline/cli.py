@@ -90,14 +90,17 @@ def run(argv: list[str] | None = None) -> int:
     """
     try:
         rc = app(args=argv, standalone_mode=False)
-        return rc if isinstance(rc, int) else 0
+        rc = rc if isinstance(rc, int) else 0
+        if rc == 130:  # typer turns Ctrl-C into a silent exit code 130
+            _interrupted()
+        return rc
     except typer.Exit as err:
         return err.exit_code
     except _CLICK_EXCEPTION as err:  # a bad flag: click's usage message, exit code 2
         err.show()
         return err.exit_code
     except (typer.Abort, KeyboardInterrupt):
-        _error("interrupted", "stopped by Ctrl-C; re-run the same command to continue", typer.colors.YELLOW)
+        _interrupted()
         return 130
     except UserError as err:
         _error("error", str(err), typer.colors.RED)
@@ -117,6 +120,10 @@ def run(argv: list[str] | None = None) -> int:
         return USER_ERROR_EXIT_CODE
     except Exception as err:  # noqa: BLE001 - the last resort: a bug, shown with its traceback
         return _internal(err)
+
+
+def _interrupted() -> None:
+    _error("interrupted", "stopped by Ctrl-C; re-run the same command to continue", typer.colors.YELLOW)
 
 
 def _internal(err: BaseException) -> int:

@@ -251,10 +251,17 @@ def _link_evals(plan: Plan, exp_dir: Path) -> None:
 
 
 def run_cli(argv: list[str]) -> None:
-    """Run one `pvi-pipeline` command in this process, exactly as typed on the command line."""
-    from pvi_pipeline.cli import app
+    """Run one `pvi-pipeline` command in this process, exactly as typed on the command line.
 
-    typer.main.get_command(app).main(args=argv, prog_name="pvi-pipeline", standalone_mode=False)
+    Errors propagate as they are (UserError, PartialFailure, Preempted); a step that ends with a
+    non-zero exit code of its own (typer.Exit) stops the plan too: later steps must not run on a
+    partial result."""
+    from pvi_pipeline.cli import app
+    from pvi_pipeline.errors import PartialFailure
+
+    rc = typer.main.get_command(app).main(args=argv, prog_name="pvi-pipeline", standalone_mode=False)
+    if isinstance(rc, int) and rc != 0:
+        raise PartialFailure(f"`pvi-pipeline {' '.join(argv)}` exited with code {rc}; the later steps did not run")
 
 
 def _argv_now(step: Step) -> list[str]:
