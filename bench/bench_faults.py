@@ -24,6 +24,12 @@ Extra scenarios: three `extract` on one --out at once, one SIGKILLed while it ho
 and "another ... is writing here", the other must finish identical to the reference); SIGTERM of
 `train` (exit code 75, then `--resume` identical to the reference).
 
+Corruption scenarios (e)-(g): a copy of the reference cache, run or dataset gets one byte
+flipped (XOR 0xFF at a seeded offset), one file deleted, or one file cut to half its length; the
+next stage must then exit 2 with an error that names the damaged unit or file, and never report
+success (for a dataset, a changed file may instead change the dataset's identity, which makes
+`extract` refuse the cache that was built from the old content).
+
 Prints a markdown table (scenario | runs | identical | refused (as expected) | failed) and the total
 wall time, writes OUT/faults.json with every run's details (kill point, return codes, identity) and
 keeps every log under OUT/logs/. Exits 1 if any run is not identical or not refused as expected.
@@ -63,6 +69,9 @@ SCENARIOS = [
     "train-pair",
     "eval-pair",
     "train-sigterm",
+    "corrupt-cache",
+    "corrupt-weights",
+    "corrupt-dataset",
 ]
 TITLES = {
     "extract": "extract: SIGKILL, re-run",
@@ -73,7 +82,11 @@ TITLES = {
     "train-pair": "(b) 2 train on one --out at once",
     "eval-pair": "(c) 2 eval on one --out at once",
     "train-sigterm": "(d) train: SIGTERM (exit 75), --resume",
+    "corrupt-cache": "(e) cache chunk flipped / deleted / truncated: train refuses",
+    "corrupt-weights": "(f) model.safetensors flipped / deleted / truncated: eval and --init refuse",
+    "corrupt-dataset": "(g) data parquet flipped / deleted / truncated: extract refuses",
 }
+CORRUPTIONS = ("flip", "delete", "truncate")
 
 
 # --- running commands ------------------------------------------------------------------------
@@ -564,6 +577,107 @@ class Campaign:
                         ok=exit_ok and same, detail=detail, wall_s=round(time.perf_counter() - start, 2))  # fmt: skip
 
 
+    # --- corruption: the stage after the damage must refuse it, by name ----------------------
+
+    def corrupt_case(self, scenario: str, mode: str, original: Path, pick, argv_of) -> None:
+        """Copy `original`, damage one file of it (`pick(copy)` chooses it), run the next stage
+        (`argv_of(copy)`), and require exit code 2 with the damaged file or unit named."""
+        start = time.perf_counter()
+        copy = self.out / scenario / mode / original.name
+        shutil.rmtree(copy.parent, ignore_errors=True)
+        copy.parent.mkdir(parents=True)
+        shutil.copytree(original, copy, symlinks=True)
+        target, names = pick(copy)
+        what = damage(target, mode, self.rng)
+        res = self.bench.run(f"{scenario}-{mode}", argv_of(copy))
+        text = log_tail(res["log"], 4000)
+        named = [n for n in names if n in text]
+        traceback = "Traceback" in text
+        ok = res["rc"] == 2 and bool(named) and not traceback
+        detail = (
+            f"{what}; rc {res['rc']}, "
+            + (f"names {named[0]!r}" if named else f"names none of {names}")
+            + ("; printed a traceback" if traceback else "")
+            + f": {text.strip().splitlines()[-1][:200] if text.strip() else ''}"
+        )
+        self.record(scenario, index=mode, rc=res["rc"], named=named, ok=ok, refused=ok, detail=detail,
+                    wall_s=round(time.perf_counter() - start, 2))  # fmt: skip
+
+    def corrupt_cache(self) -> None:
+        self.reference("extract")
+
+        def pick(store: Path):
+            units = sorted(p.name for p in (store / "vjepa2").iterdir() if p.is_dir())
+            unit = self.rng.choice(units)
+            chunks = sorted(p for p in (store / "vjepa2" / unit).iterdir() if p.name.startswith("c"))
+            return self.rng.choice(chunks), [unit, "episode"]
+
+        def argv_of(store: Path) -> list[str]:
+            argv = self.train_argv(self.out / "corrupt-cache" / f"run-{store.parent.name}")
+            argv[argv.index("--cache") + 1] = str(store)
+            return argv
+
+        for mode in CORRUPTIONS:
+            shutil.rmtree(self.out / "corrupt-cache" / f"run-{mode}", ignore_errors=True)
+            self.corrupt_case("corrupt-cache", mode, self.ref_cache, pick, argv_of)
+
+    def corrupt_weights(self) -> None:
+        self.reference("train")
+        from pvi_pipeline.training.checkpoint import last_checkpoint
+
+        def pick(run: Path):
+            ck = last_checkpoint(run / "checkpoints")
+            return ck.model_file, [str(ck.path.relative_to(run.parent)), "model.safetensors"]
+
+        for mode in CORRUPTIONS:
+            def eval_argv(run: Path, mode=mode) -> list[str]:
+                argv = self.eval_argv(self.out / "corrupt-weights" / f"eval-{mode}")
+                argv[argv.index("--run") + 1] = str(run)
+                return argv
+
+            self.corrupt_case("corrupt-weights", mode, self.ref_run, pick, eval_argv)
+
+    def corrupt_dataset(self) -> None:
+        self.reference("extract")
+
+        def pick(dataset: Path):
+            files = sorted((dataset / "data").rglob("*.parquet"))
+            target = self.rng.choice(files)
+            return target, [str(target.relative_to(dataset)), target.name]
+
+        def argv_of(dataset: Path) -> list[str]:
+            # extract onto a copy of the cache built from the undamaged dataset: a damaged file must
+            # be refused (or make the dataset a different one), never reused or half-written
+            store = self.out / "corrupt-dataset" / f"store-{dataset.parent.name}"
+            shutil.rmtree(store, ignore_errors=True)
+            shutil.copytree(self.ref_cache, store)
+            argv = self.extract_argv(store)
+            argv[argv.index("--dataset") + 1] = str(dataset)
+            return argv
+
+        for mode in CORRUPTIONS:
+            self.corrupt_case("corrupt-dataset", mode, self.dataset, pick, argv_of)
+
+
+def damage(path: Path, mode: str, rng: random.Random) -> str:
+    """Flip one byte, delete the file or cut it to half; says what was done."""
+    size = path.stat().st_size
+    if mode == "flip":
+        at = rng.randrange(size)
+        with open(path, "r+b") as f:
+            f.seek(at)
+            byte = f.read(1)[0]
+            f.seek(at)
+            f.write(bytes([byte ^ 0xFF]))
+        return f"flipped byte {at} of {path.name} ({size} B)"
+    if mode == "delete":
+        path.unlink()
+        return f"deleted {path.name}"
+    with open(path, "r+b") as f:
+        f.truncate(size // 2)
+    return f"truncated {path.name} to {size // 2} of {size} B"
+
+
 def leases(store: Path) -> list[dict]:
     out = []
     for f in (store / "_ledger" / "leases").glob("*/g*.json"):
@@ -580,7 +694,8 @@ def table(runs: list[dict], scenarios: list[str]) -> str:
         rows = [r for r in runs if r["scenario"] == s]
         if not rows:
             continue
-        refused = str(sum(bool(r.get("refused")) for r in rows)) if s.endswith("-pair") else "—"
+        counted = s.endswith("-pair") or s.startswith("corrupt-")
+        refused = str(sum(bool(r.get("refused")) for r in rows)) if counted else "—"
         lines.append(
             f"| {TITLES[s]} | {len(rows)} | {sum(bool(r.get('identical')) for r in rows)} | {refused} | "
             f"{sum(not r.get('ok') for r in rows)} |"
@@ -616,8 +731,10 @@ def main() -> None:
             camp.extract_concurrent()
         elif s in ("train-pair", "eval-pair"):
             camp.pair(s.split("-")[0])
-        else:
+        elif s == "train-sigterm":
             camp.train_sigterm()
+        else:
+            getattr(camp, s.replace("-", "_"))()
         print(f"  ({time.perf_counter() - t0:.0f} s)", flush=True)
     wall = time.perf_counter() - start
 

@@ -33,8 +33,9 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
-    # Plain help text: rich markup would swallow "[tensorboard]"-style brackets in option help.
-    rich_markup_mode=None,
+    # Markdown, not rich markup: rich markup swallows "[tensorboard]"-style brackets in option help;
+    # markdown keeps them and shows the option groups (rich_help_panel).
+    rich_markup_mode="markdown",
     context_settings={"max_content_width": 100, "terminal_width": 100},
 )
 # `--help` fits 100 columns whatever the terminal says (rich reads this when it renders help).

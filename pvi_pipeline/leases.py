@@ -1,7 +1,8 @@
 """Leases on shared storage: at most one live holder per name, across processes and machines.
 
-    <folder>/<name>/g<N>.json   a claim: host, pid, time. The highest generation N holds the
-                                name; its mtime is renewed while the holder works.
+    <folder>/<name>/g<N>.json   a claim: host, host_id, pid, start, time. The highest
+                                generation N holds the name; its mtime is renewed while the
+                                holder works.
 
 Claiming is an exclusive create of generation 0: the claim is written to a private temp file
 and hard-linked into place (link fails if the name exists, also on NFS), so exactly one of
@@ -9,6 +10,12 @@ several contenders wins and no reader ever sees an empty lease. Taking over a le
 not renewed for `timeout_s`, or whose holder on this host has died, is the same exclusive
 create of generation N+1. A holder that finds a higher generation than its own has lost the
 name and must not commit.
+
+Whose process a lease names: containers often share a hostname, so a holder is identified by
+`host_id()` (the kernel's boot id and the pid namespace: pids mean the same process only where
+both are equal), its pid, and the pid's start time (a reused pid has another one). A holder
+whose host_id is not ours is judged by its renewals alone. Leases written before these fields
+existed are judged as before: same hostname, pid alive.
 
 The extract ledger leases one name per work unit; `OwnerLock` leases a whole output folder
 (a run directory, an eval folder) to one writer.
@@ -96,7 +103,9 @@ class Leases:
         path.parent.mkdir(parents=True, exist_ok=True)
         info = {
             "host": socket.gethostname(),
+            "host_id": host_id(),
             "pid": os.getpid(),
+            "start": process_start(os.getpid()),
             "time": time.time(),
             "generation": generation,
         }
@@ -130,25 +139,17 @@ class Leases:
         return self._create(name, top + 1)
 
     def _holder_is_dead(self, name: str, generation: int) -> bool:
-        """True if the lease was taken on this host by a process that no longer exists (a killed
-        holder on this machine is taken over at once instead of after `timeout_s`), or cannot be
-        read (leases appear complete, so an unreadable one, e.g. left by an older version that
-        created the file before writing it, holds nothing)."""
+        """True if the lease's holder provably no longer runs (a killed holder on this machine is
+        taken over at once instead of after `timeout_s`), or the lease cannot be read (leases
+        appear complete, so an unreadable one, e.g. left by an older version that created the
+        file before writing it, holds nothing)."""
         try:
             info = json.loads(self._path(name, generation).read_text())
         except FileNotFoundError:
             return False
         except (json.JSONDecodeError, UnicodeDecodeError):
             return True
-        if info.get("host") != socket.gethostname():
-            return False
-        try:
-            os.kill(int(info["pid"]), 0)
-        except ProcessLookupError:
-            return True
-        except (PermissionError, KeyError, ValueError):
-            return False
-        return False
+        return holder_is_dead(info)
 
     def lease_info(self, name: str) -> dict[str, Any] | None:
         """The current holder's host, pid, time, age_s and whether it is stale; None if unheld."""
@@ -169,6 +170,69 @@ class Leases:
         return {n: info for n in names if (info := self.lease_info(n)) is not None}
 
 
+# -- who holds a lease ----------------------------------------------------------------------------
+
+_BOOT_ID = Path("/proc/sys/kernel/random/boot_id")
+
+
+def host_id() -> str | None:
+    """This process's host as far as pids go: '<boot id>/<pid namespace>', or None off Linux.
+
+    The boot id is random per kernel boot, so two machines (or containers on two machines) that
+    share a hostname still differ; the pid namespace tells containers on one kernel apart, whose
+    pids name different processes."""
+    try:
+        boot = _BOOT_ID.read_text().strip()
+        namespace = os.readlink("/proc/self/ns/pid")
+    except OSError:
+        return None
+    return f"{boot}/{namespace}"
+
+
+def process_start(pid: int) -> int | None:
+    """Start time of `pid` (clock ticks after boot, /proc/<pid>/stat field 22); None if there is no
+    such process, or it is a zombie (it has exited, and its parent has not reaped it yet)."""
+    try:
+        stat = Path(f"/proc/{int(pid)}/stat").read_text()
+    except (OSError, ValueError):
+        return None
+    fields = stat[stat.rindex(")") + 2 :].split()  # after "pid (comm) ": field 3 (state) onwards
+    if fields[0] in ("Z", "X"):
+        return None
+    return int(fields[22 - 3])
+
+
+def holder_is_dead(info: dict[str, Any]) -> bool:
+    """True only when the holder ran on this host and its process is gone (or its pid now names
+    another process). A holder on another host, or one we cannot check, counts as alive."""
+    try:
+        pid = int(info["pid"])
+    except (KeyError, TypeError, ValueError):
+        return False
+    here = host_id()
+    if "host_id" not in info or (info["host_id"] is None and here is None):
+        return _old_style_dead(info, pid)  # an older lease, or no /proc here: hostname and pid
+    if info["host_id"] != here:
+        return False  # another machine, or another container's pids: its renewals decide
+    start = process_start(pid)
+    return start is None or (info.get("start") is not None and start != info["start"])
+
+
+def _old_style_dead(info: dict[str, Any], pid: int) -> bool:
+    """Leases without host_id (older versions, or hosts without /proc): same hostname, pid gone."""
+    if info.get("host") != socket.gethostname():
+        return False
+    if Path("/proc/self/stat").exists():
+        return process_start(pid) is None  # also a zombie: it has exited
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except OSError:
+        return False
+    return False
+
+
 class OwnerLock:
     """Exclusive, stale-safe ownership of one output folder by one writer process.
 
@@ -177,8 +241,8 @@ class OwnerLock:
 
     The lease lives beside the folder (`.<name>.lock/`), so `--overwrite` may delete the folder
     itself. It is renewed every `renew_s` from a daemon thread; a second writer is refused with
-    the holder named, and takes over only when the holder is provably gone (its pid is dead on
-    this host) or has not renewed for `timeout_s` (a holder on another machine that died).
+    the holder named, and takes over only when the holder is provably gone (its process is gone
+    from this host: see `holder_is_dead`) or has not renewed for `timeout_s` (a holder on another machine that died).
     """
 
     def __init__(self, folder: str | os.PathLike, what: str, timeout_s: float = 120.0, renew_s: float = 10.0):

@@ -347,6 +347,9 @@ def _rewrite_episode_rows(ds: Path, episode: int, edit) -> Path:
         if episode in set(pq.read_table(p, columns=["episode_index"]).column(0).to_pylist())
     ]
     pq.write_table(edit(pq.read_table(path)), path)
+    # an edit by another tool: the writer's checksum manifest no longer applies (the user guide's
+    # way to accept a deliberate edit), so the checks below see the defect itself
+    (ds / "meta" / "pvi_checksums.json").unlink(missing_ok=True)
     return path
 
 
@@ -400,11 +403,10 @@ def test_one_bad_episode_fails_alone(tmp_path, case, capsys):
     assert sorted(u.id for u in store.units() if store.is_committed(u.id)) == ["00_000000", "00_000002"]
     good = np.concatenate([load_episode(ds, e).state for e in (0, 2)])
     assert np.allclose(store.stats["state"]["mean"], compute_stats(good)["mean"])
-    if case == "empty episode":  # train opens the incomplete cache, and says what is missing
-        from pvi_pipeline.schemas.run import TrainConfig
-        from pvi_pipeline.training.session import _open_caches
+    if case == "empty episode":  # train's check of an incomplete cache says what is missing
+        from pvi_pipeline.training.session import _warn_incomplete
 
-        _open_caches(TrainConfig(caches=[str(out)], method="base", out=str(tmp_path / "run")))
+        _warn_incomplete(store)
         warning = capsys.readouterr().err
         assert "1 of 3 episodes are not in the cache (1 failed extraction" in warning and why in warning
 

@@ -285,4 +285,4 @@ def test_train_cli_has_the_env_state_flag():
     app.command("noop")(lambda: None)
     res = CliRunner().invoke(app, ["train", "--help"], env={"COLUMNS": "200"})
     assert res.exit_code == 0 and "--env-state" in res.output
-    assert "low-dim mode: also condition on the cache's" in res.output
+    assert "low-dim mode: also condition on the cache's" in res.output.lower()

@@ -63,7 +63,7 @@ def _rollout(policy, seed, max_steps=30, record=False):
 def test_metadata_describes_the_served_run(served):
     pvi, _, server, _ = served
     meta = fetch_metadata(server.url)
-    assert meta["run"] == "run-pvi" and meta["run_dir"] == str(pvi.resolve()) and meta["method"] == "pvi"
+    assert meta["run"] == "run-pvi" and "run_dir" not in meta and meta["method"] == "pvi"
     assert meta["views"] == list(VIEWS) and meta["image_size"] == list(helpers.IMAGE_SIZE)
     assert meta["action_steps"] == ACTION_STEPS and meta["action_horizon"] == 16
     assert meta["encoders"] == ["vjepa2"] and meta["vlm"] is True and meta["env_state_dim"] == 0
@@ -108,6 +108,8 @@ def test_eval_through_the_server_matches_in_process_eval(served, tmp_path):
         "1",
         "--action-steps",
         str(ACTION_STEPS),
+        "--temporal-ensemble",  # chunks as predicted, as the in-process config above
+        "off",
         "--out",
         str(tmp_path / "srv"),
     ]
@@ -131,11 +133,12 @@ def test_eval_through_the_server_matches_in_process_eval(served, tmp_path):
     saved = {
         name: json.loads((tmp_path / name / "eval_config.json").read_text()) for name in ("local", "srv")
     }
-    assert saved["srv"]["config"]["server"] == server.url and saved["srv"]["config"]["run"] == str(
-        pvi.resolve()
-    )
+    # The served run is known by its name (the server does not tell its folder), so the report
+    # reads no parameters or loss of it.
+    assert saved["srv"]["config"]["server"] == server.url and saved["srv"]["config"]["run"] == "run-pvi"
+    assert saved["srv"].pop("run") is None and saved["local"].pop("run") == str(pvi.resolve())
     for s in saved.values():
-        for key in ("out", "server", "progress"):  # progress: the CLI's bar, off in run_eval above
+        for key in ("out", "server", "progress", "run"):  # progress: the CLI's bar, off in run_eval above
             s["config"].pop(key)
     assert saved["srv"] == saved["local"]  # label, method, training tasks, image size, seeds checked
 
@@ -188,7 +191,7 @@ BAD_ACTS = [
     ),
     (
         {"type": "act", "obs": {"state": STATE, "images": _images(cam_right_wrist=_frame((48, 60, 3)))}},
-        "differs",
+        "a 48x60 frame; this run takes 48x64 frames",
     ),
     ({"type": "act", "obs": [1, 2]}, "act.obs: expected a map"),
     ({"type": "act", "obs": {"state": STATE}, "extra": 1}, "act: unknown key(s) ['extra']"),
@@ -413,7 +416,16 @@ def test_serve_command_answers_and_stops_on_sigterm(served, capsys):
     thread = threading.Thread(target=drive)
     thread.start()
     command(
-        run=pvi, host="127.0.0.1", port=port, device="cpu", action_steps=4, sample_steps=4, session_timeout=60
+        run=pvi,
+        host="127.0.0.1",
+        port=port,
+        device="cpu",
+        action_steps=4,
+        sample_steps=4,
+        session_timeout=60,
+        temporal_ensemble="off",
+        token=None,
+        allow_origin=[],
     )
     thread.join()
     assert not errors, errors

@@ -238,29 +238,29 @@ def test_disk_full_at_a_checkpoint_names_it_and_keeps_the_last_one(demo_cache, t
     import pvi_pipeline.training.checkpoint as checkpoint
 
     out = tmp_path / "full"
-    real_save, calls = torch.save, []
+    real_save, calls = checkpoint.save_file, []
 
-    def save_until_full(obj, path, *a, **kw):
+    def save_until_full(tensors, path, *a, **kw):
         calls.append(path)
-        if len(calls) == 2:
+        if len(calls) == 4:  # two files a checkpoint: step 4's training state
             raise OSError(errno.ENOSPC, "No space left on device")
-        return real_save(obj, path, *a, **kw)
+        return real_save(tensors, path, *a, **kw)
 
-    monkeypatch.setattr(checkpoint.torch, "save", save_until_full)
+    monkeypatch.setattr(checkpoint, "save_file", save_until_full)
     with pytest.raises(UserError, match=r"000004: cannot write the checkpoint of step 4 .*000002 is intact"):
         train(_cfg(demo_cache, out, steps=6, checkpoint_every=2), progress=False)
     assert not list((out / "checkpoints").glob(".tmp-*"))
-    monkeypatch.setattr(checkpoint.torch, "save", real_save)
+    monkeypatch.setattr(checkpoint, "save_file", real_save)
     assert train(_cfg(demo_cache, out, steps=6, checkpoint_every=2), resume=True, progress=False).step == 6
 
 
 def test_resume_skips_a_truncated_checkpoint(demo_cache, tmp_path, capsys):
-    """A torn training_state.pt in the newest checkpoint: --resume says so and continues from the
+    """A torn training state in the newest checkpoint: --resume says so and continues from the
     previous intact one, ending where an uninterrupted run ends."""
     ref, cut = tmp_path / "ref", tmp_path / "cut"
     train(_cfg(demo_cache, ref, steps=9), progress=False)
     train(_cfg(demo_cache, cut, steps=9), stop_after=6, progress=False)
-    torn = cut / "checkpoints" / "000006" / "training_state.pt"
+    torn = cut / "checkpoints" / "000006" / "training_state.safetensors"
     torn.write_bytes(torn.read_bytes()[:100])
 
     result = train(_cfg(demo_cache, cut, steps=9), resume=True, progress=False)
@@ -420,7 +420,7 @@ def test_run_dir_flags(demo_cache, tmp_path):
     out = tmp_path / "r"
     out.mkdir()
     (out / "something").write_text("x")
-    with pytest.raises(UserError, match="--resume.*--overwrite"):
+    with pytest.raises(UserError, match="holds no run.*--overwrite"):  # not a run: nothing to --resume
         train(_cfg(demo_cache, out), progress=False)
     with pytest.raises(UserError, match="exclusive"):
         train(_cfg(demo_cache, out), resume=True, overwrite=True, progress=False)

@@ -179,6 +179,12 @@ def make_plan(job: ExtractJob, num_views: int | None = None, identities: bool | 
     v = num_views or views.pop()
     window = WindowSpec(num_frames=job.frames, sample_fps=job.sample_fps, action_horizon=job.action_horizon)
     enc_specs, vlm_spec, unidentified = encoder_specs(job, identities)
+    for s in enc_specs:
+        if s.grid < 1:  # pooled away every token
+            full = s.preprocessing.crop // s.patch_size
+            raise UserError(
+                f"--pool {job.pool} is out of range [1, {full}]: {s.name}'s patch grid is {full} x {full}"
+            )
     names = [s.name for s in enc_specs]
     if len(set(names)) != len(names):
         raise UserError(f"extract: two --encoder give the same feature name {names}")
@@ -304,6 +310,116 @@ def prepare_store(job: ExtractJob, plan: Plan, overwrite: bool = False) -> Cache
     return CacheStore.create(
         path, plan.layout, stats, plan.units, overwrite=overwrite, lease_timeout_s=job.lease_timeout_s
     )
+
+
+# -- memory of the model forwards (the --batch-size bound) -------------------------------------------
+
+
+# bytes per value by dtype name (the models' input and activation dtype is their output dtype)
+_ITEM_BYTES = {"float32": 4, "bfloat16": 2, "float16": 2}
+
+
+def _layer_bytes(tokens: int, hidden: int, mlp: int, item: int) -> int:
+    """Activations of one transformer layer over `tokens` tokens at inference (one layer is
+    alive at a time): residual stream, its normed copy, q, k, v and the attention output
+    (6 x hidden), and the MLP's two intermediates. SDPA, transformers' default attention, does
+    not hold the tokens x tokens score matrix."""
+    return item * tokens * (6 * hidden + 2 * mlp)
+
+
+def _encoder_window_bytes(spec: dict[str, Any], frames: int, views: int) -> int:
+    cfg, crop = spec["config"], spec["preprocessing"]["crop"]
+    item = _ITEM_BYTES.get(spec["out_dtype"], 4)
+    seen = frames if spec["frames"] == "window" else 1
+    tubelet = int(spec.get("tubelet_size", 1))
+    grid = crop // spec["patch_size"]
+    tokens = max(seen, tubelet) // tubelet * grid * grid  # per view, before pooling
+    hidden = int(cfg["hidden_size"])
+    mlp = int(cfg.get("intermediate_size") or hidden * cfg.get("mlp_ratio", 4))
+    pixels = seen * 3 * crop * crop * item
+    return views * (pixels + _layer_bytes(tokens, hidden, mlp, item))
+
+
+def _vlm_window_bytes(spec: dict[str, Any]) -> int:
+    cfg, size = spec["config"], spec["preprocessing"]["crop"]
+    item = _ITEM_BYTES.get(spec["out_dtype"], 4)
+    vision, language = cfg["vision"], cfg["language"]
+    views = int(spec["num_views"])
+    image = 3 * size * size * item + _layer_bytes(
+        int(spec["image_tokens_per_view"]), int(vision["hidden_size"]), int(vision["intermediate_size"]), item
+    )
+    text = _layer_bytes(
+        int(spec["max_tokens"]), int(language["hidden_size"]), int(language["intermediate_size"]), item
+    )
+    return views * image + text
+
+
+def window_bytes(layout: CacheLayout, num_views: int) -> int:
+    """Memory one window takes in the model forwards, estimated from the encoder and VLM specs:
+    each model's input pixels and its widest layer's activations (measured: tiny presets at 8
+    frames, 3 views, need about 2.3 MB a window; the estimate gives 2.4 MB)."""
+    frames = int(layout.window["num_frames"])
+    total = sum(_encoder_window_bytes(spec, frames, num_views) for spec in layout.encoders.values())
+    if layout.vlm:
+        total += _vlm_window_bytes(layout.vlm)
+    return max(1, total)
+
+
+def available_memory(device: str) -> int | None:
+    """Bytes free for the forwards on `device`: the GPU's free memory, or this machine's
+    available memory (within its cgroup limit); None if unknown."""
+    if device.startswith("cuda"):
+        import torch
+
+        return int(torch.cuda.mem_get_info(torch.device(device))[0])
+    free = _meminfo_available()
+    limit = _cgroup_room()
+    if free is None or limit is None:
+        return free if limit is None else limit
+    return min(free, limit)
+
+
+def _meminfo_available() -> int | None:
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _cgroup_room() -> int | None:
+    """memory.max - memory.current of this process's cgroup (v2), None without a limit."""
+    try:
+        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+        if limit == "max":
+            return None
+        return int(limit) - int(Path("/sys/fs/cgroup/memory.current").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def check_batch_size(job: ExtractJob, plan: Plan, workers: int = 1) -> None:
+    """UserError when --batch-size windows per forward, in every worker, would not fit in the
+    memory free on the device (the range is computed from `window_bytes`)."""
+    from pvi_pipeline.cache.status import human_bytes
+
+    per_window = window_bytes(plan.layout, len(plan.infos[0].views))
+    free = available_memory(job.device)
+    if free is None:
+        return
+    most = max(1, free // (per_window * workers))
+    if job.batch_size > most:
+        per = f" per worker ({workers} workers)" if workers > 1 else ""
+        raise UserError(
+            f"--batch-size {job.batch_size} is out of range [1, {most}]: a window needs about "
+            f"{human_bytes(per_window)} in the model forwards and {job.device} has {human_bytes(free)} "
+            f"free{per}; use a smaller --batch-size"
+        )
 
 
 # -- the worker side ----------------------------------------------------------------------------

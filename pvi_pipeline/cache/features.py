@@ -129,19 +129,24 @@ def _check_episode(episode: Episode) -> None:
             raise DatasetError(where, episode.index, field, f"NaN or inf at frame {frame}")
 
 
-def _check_finite(x, episode: Episode, field: str, first_anchor: int) -> None:
-    import torch
+def _checked(x, episode: Episode, field: str, anchors: np.ndarray) -> np.ndarray:
+    """`to_stored(x)`, or a DatasetError naming the first sample (by anchor frame) whose output holds
+    NaN, inf or a value the cache loader would refuse (beyond ±VALUE_LIMIT)."""
+    from pvi_pipeline.cache.integrity import VALUE_LIMIT, bad_rows
 
-    if not bool(torch.isfinite(x).all()):
+    block = to_stored(x)
+    bad = bad_rows(block, str(x.dtype).removeprefix("torch."))
+    if len(bad):
         from pvi_pipeline.data.lerobot import DatasetError
 
-        row = int(torch.nonzero(~torch.isfinite(x).flatten(1).all(1))[0][0])
         raise DatasetError(
             episode.source or "<episode>",
             episode.index,
             field,
-            f"encoder output has NaN or inf for the sample at anchor frame {first_anchor + row}",
+            f"encoder output has NaN, inf or values beyond +-{VALUE_LIMIT:g} for the sample at anchor "
+            f"frame {int(anchors[bad[0]])}",
         )
+    return block
 
 
 @dataclass
@@ -231,15 +236,13 @@ def encode_prepared(
         for enc in encoders:
             x = timed("gather_s", prepared.frames.windows, enc, lo, hi)  # [B, V, T', 3, c, c]
             out = timed(f"encode_{enc.name}_s", enc.encode_preprocessed, x)  # [B, N, d_E]
-            _check_finite(out, episode, enc.name, int(anchor[lo]))
-            emit(enc.name, lo, to_stored(out))
+            emit(enc.name, lo, _checked(out, episode, enc.name, anchor[lo:hi]))
         if vlm is not None:
             pixels = prepared.vlm_pixels[lo:hi]  # [B, V, 3, s, s]
             emb, mask = timed(
                 f"encode_{VLM_FEATURE}_s", vlm.encode_preprocessed, pixels, [episode.task] * (hi - lo)
             )
-            _check_finite(emb, episode, VLM_FEATURE, int(anchor[lo]))
-            emit(VLM_FEATURE, lo, to_stored(emb))  # [B, S, D]
+            emit(VLM_FEATURE, lo, _checked(emb, episode, VLM_FEATURE, anchor[lo:hi]))  # [B, S, D]
             outputs["vl_mask"].append(mask.cpu().numpy().astype(bool))  # [B, S]
 
     result = {name: np.concatenate(parts) for name, parts in outputs.items() if parts} | prepared.small

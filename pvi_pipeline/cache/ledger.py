@@ -5,8 +5,9 @@ independent `pvi-pipeline extract` processes on other machines (shared file syst
 coordinate the same way:
 
     _ledger/units.json              the unit list (written once by the coordinator)
-    _ledger/leases/<unit>/g<N>.json a claim: host, pid, time. The highest generation N holds the
-                                    unit; its mtime is renewed while the holder works.
+    _ledger/leases/<unit>/g<N>.json a claim: host, host id, pid, start time. The highest
+                                    generation N holds the unit; its mtime is renewed while the
+                                    holder works.
     _ledger/done/<unit>.json        the commit marker (written last, temp + os.replace)
     _ledger/failed/<unit>.json      why the unit's last attempt failed
 

@@ -6,6 +6,11 @@ Reading strategy (reference zarr_cache_bench.md §6.4):
   RAM, already normalized with the cache's statistics;
 - the large features (encoder tokens, VLM embeddings) are read one sample per call (one chunk
   file each) by a pool of `num_workers` threads, `prefetch` batches ahead.
+Every read is checked (`CacheStore.read_sample` / `read_unit`, cache/integrity.py): a missing,
+truncated or undecodable chunk file, NaN / inf / absurd values, or index arrays that disagree
+with the done markers stop with a UserError naming the cache, file, unit, episode and sample.
+The value check runs on the reader threads, one integer pass per sample (a tiny training step:
+19.1 vs 19.0 steps/s with and without it).
 
 Order: the stream is a pure function of (seed, position). Global stream position `p` is drawn
 from cache `c(p)` (per-block seeded choice by the mixture weights); it is the `q`-th draw from
@@ -106,13 +111,14 @@ class _Source:
             small.remove("vl_mask")
         if env_state:
             small.append(ENV_STATE_FEATURE)
-        per_unit = {u: self.store.read_unit(u, small) for u in self.units}
+        per_unit = {u: self.store.read_unit(u, small) for u in self.units}  # checked reads
         ram = {}
         for name in small:
             full = np.concatenate([per_unit[u][name] for u in self.units])
             # manifest rows index the unit arrays: gather them in manifest order
             offsets = np.cumsum([0] + [len(per_unit[u][name]) for u in self.units])[:-1]
             ram[name] = full[offsets[self.sample_unit] + self.sample_row]
+        self._check_indices(ram, manifest)
         ram["state"] = normalize(ram["state"], self.store.stats["state"]).astype(np.float32)
         ram["action"] = normalize(ram["action"], self.store.stats["action"]).astype(np.float32)
         if env_state:  # the same min-max convention as state, with the cache's own stats
@@ -141,15 +147,33 @@ class _Source:
         self.order = np.repeat(np.arange(self.size), np.where(hit, repeat, 1))
         self.draws = len(self.order)
 
+    def _check_indices(self, ram: dict[str, np.ndarray], manifest) -> None:
+        """The index arrays must say what the done markers (the manifest) say: a damaged shard
+        file that still decodes shows up here before it feeds training a wrong episode or frame."""
+        for name in ("episode_index", "frame_index", "task_index"):
+            wrong = np.flatnonzero(ram[name] != manifest.column(name).to_numpy())
+            if len(wrong):
+                i = int(wrong[0])
+                unit, row = self.units[self.sample_unit[i]], int(self.sample_row[i])
+                said = manifest.column(name)[i].as_py()
+                raise self.store.corrupt(
+                    unit,
+                    (row, row + 1),
+                    self.store.path / name / f"ep_{unit}",
+                    f"says {name} {int(ram[name][i])}, the unit's done marker says {said}",
+                )
+
     def read_large(self, i: int) -> dict[str, np.ndarray]:
-        """Large features of sample i (one chunk read per feature), stored dtypes."""
+        """Large features of sample i (one chunk file per feature), stored dtypes. Checked: a
+        missing, truncated or undecodable chunk file, or NaN / inf / absurd values in it, is a
+        UserError naming the cache, file, unit, episode and sample (CacheStore.read_sample)."""
         unit, row = int(self.sample_unit[i]), int(self.sample_row[i])
         out = {}
         for name in self.large:
             arr = self._arrays.get((name, unit))
             if arr is None:
-                arr = self._arrays.setdefault((name, unit), self.store.array(name, self.units[unit]))
-            out[name] = arr[row]
+                arr = self._arrays.setdefault((name, unit), self.store.open_array(name, self.units[unit]))
+            out[name] = self.store.read_sample(name, self.units[unit], row, arr)
         return out
 
 

@@ -85,8 +85,12 @@ def read_samples(store, names: list[str], units: np.ndarray, rows: np.ndarray):
     for unit in dict.fromkeys(units):
         mine = np.flatnonzero(units == unit)
         order.append(mine)
-        for name in names:
-            values = store.array(name, unit).oindex[rows[mine]]
+        for name in names:  # checked reads: a damaged chunk file is a UserError naming it
+            if store.layout.features[name].large:
+                array = store.open_array(name, unit)
+                values = np.stack([store.read_sample(name, unit, int(r), array) for r in rows[mine]])
+            else:
+                values = store.read_unit(unit, [name])[name][rows[mine]]
             if name in logical:
                 values = to_torch(np.ascontiguousarray(values), logical[name]).float().numpy()
             out[name].append(np.asarray(values, dtype=np.float32))
@@ -178,7 +182,12 @@ def probe_cache(
     features = features or available
     unknown = [f for f in features if f not in available]
     if unknown:
-        raise UserError(f"--feature {unknown}: not cached in {store.path} (it holds {', '.join(available)})")
+        from pvi_pipeline.encoders.names import did_you_mean
+
+        raise UserError(
+            f"--feature {unknown[0]!r}: not cached in {store.path} (it holds {', '.join(available)})"
+            f"{did_you_mean(unknown[0], available)}"
+        )
     feats, env, joints, episodes = load_probe_data(store, features, max_samples, seed)
     if len(np.unique(episodes)) < folds:
         raise UserError(

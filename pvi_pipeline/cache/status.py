@@ -30,6 +30,12 @@ def human_bytes(n: float) -> str:
     return f"{n:.1f} TB"
 
 
+def _made_by(spec: dict) -> str:
+    """' (preset)' of an encoder or VLM spec, or its model type; '' if it names neither."""
+    name = spec.get("preset") or spec.get("model_type")
+    return f" ({name})" if name else ""
+
+
 def store_status(path: str | os.PathLike) -> str:
     """A few lines: unit counts by state, samples, bytes on disk, rate and ETA, failures."""
     store = CacheStore.open(path)
@@ -46,14 +52,14 @@ def store_status(path: str | os.PathLike) -> str:
     samples_all = sum(u.num_samples for u in units)
     disk = _bytes_on_disk(store.path)
     state = "complete" if len(committed) == len(units) else f"{len(committed) / max(1, len(units)):.0%} done"
-    models = [f"{n} ({e.get('preset') or e.get('model_type')})" for n, e in store.encoders.items()]
-    if store.vlm:
-        models.append(f"vl_embs ({store.vlm.get('preset') or store.vlm.get('model_type')})")
+    # encoders by their feature name, the one train --aux / probe --feature take (encoders/names.py)
+    models = [f"{n}{_made_by(e)}" for n, e in store.encoders.items()]
+    vlm = f"; VLM: vl_embs{_made_by(store.vlm)}" if store.vlm else ""
     w, shrink = store.window, store.layout.shrink
     lines = [
         f"cache {store.path}: {state}  (fingerprint {store.fingerprint})",
-        f"features: {', '.join(models) or 'none'}; window {w['num_frames']} frames at {w['sample_fps']:g} fps, "
-        f"anchor stride {shrink.anchor_stride}",
+        f"encoder features (--aux): {', '.join(models) or 'none'}{vlm}",
+        f"window {w['num_frames']} frames at {w['sample_fps']:g} fps, anchor stride {shrink.anchor_stride}",
         f"units: {len(committed)} done, {len(live)} claimed, {len(bad)} failed, {len(pending)} pending "
         f"(of {len(units)}){f'; {len(stale)} stale leases' if stale else ''}",
         f"samples: {samples_done} / {samples_all} committed; {human_bytes(disk)} on disk"

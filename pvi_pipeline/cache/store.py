@@ -17,6 +17,7 @@ write the same file, and a reader never sees half a unit.
 
 from __future__ import annotations
 
+import itertools
 import os
 import shutil
 import socket
@@ -28,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from pvi_pipeline.atomic import replacing
+from pvi_pipeline.cache.integrity import VALUE_LIMIT, bad_rows, decode_chunk
 from pvi_pipeline.cache.ledger import LEDGER_DIR, Lease, Ledger
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas.cache import ENV_STATE_FEATURE, SCHEMA_VERSION, CacheLayout, FeatureSpec, UnitSpec
@@ -195,10 +197,88 @@ class CacheStore:
 
         return zarr.open_array(str(self.path / feature / array_name(unit)), mode=mode)
 
+    # Reads of committed units are checked (see cache/integrity.py): a missing, truncated or
+    # undecodable chunk file, or values no encoder gives, is a UserError naming the file, the
+    # unit, its episode and the sample, instead of fill values or a zarr traceback.
+
+    def open_array(self, feature: str, unit: str):
+        """`array(feature, unit)` of a committed unit, or a UserError naming it if it cannot be opened."""
+        try:
+            return self.array(feature, unit)
+        except Exception as err:  # zarr's own errors for a missing or damaged zarr.json
+            path = self.path / feature / array_name(unit) / "zarr.json"
+            raise self.corrupt(unit, None, path, f"cannot be opened ({type(err).__name__}: {err})") from None
+
+    def read_sample(self, feature: str, unit: str, row: int, array: Any = None) -> np.ndarray:
+        """Sample `row` of a large feature of a committed unit, read from its chunk file (stored
+        dtype, read-only). `array`: the opened `open_array(feature, unit)`, to skip its zarr.json."""
+        array = array if array is not None else self.open_array(feature, unit)
+        return self._read_chunk(feature, unit, array, (row, *(0,) * (array.ndim - 1)))[0]
+
     def read_unit(self, unit: str, features: list[str] | None = None) -> dict[str, np.ndarray]:
-        """All samples of one committed unit, stored dtypes (bf16 as uint16 bits)."""
+        """All samples of one committed unit, stored dtypes (bf16 as uint16 bits), checked."""
         names = features if features is not None else list(self.layout.features)
-        return {n: self.array(n, unit)[...] for n in names}
+        return {n: self._read_array(n, unit) for n in names}
+
+    def _read_array(self, feature: str, unit: str) -> np.ndarray:
+        array = self.open_array(feature, unit)
+        if array.shards is None:  # chunk files (large features): each one read and checked here
+            return np.concatenate([self._read_chunk(feature, unit, array, c) for c in _chunk_coords(array)])
+        folder = self.path / feature / array_name(unit)
+        for coords in _chunk_coords(array):  # shards (small features): zarr checks their index
+            path = folder / array.metadata.chunk_key_encoding.encode_chunk_key(coords)
+            if not path.is_file():
+                raise self.corrupt(unit, _rows_of(array, coords), path, "is missing (deleted?)")
+        try:
+            values = array[...]
+        except Exception as err:  # zarr's own errors: a damaged shard fails its index checksum
+            raise self.corrupt(unit, None, folder, f"does not decode ({type(err).__name__}: {err})") from None
+        self._check_values(feature, unit, values, folder, first_row=0)
+        return values
+
+    def _read_chunk(self, feature: str, unit: str, array: Any, coords: tuple[int, ...]) -> np.ndarray:
+        path = (
+            self.path
+            / feature
+            / array_name(unit)
+            / array.metadata.chunk_key_encoding.encode_chunk_key(coords)
+        )
+        rows = _rows_of(array, coords)
+        try:
+            values = decode_chunk(array, path.read_bytes())
+        except FileNotFoundError:
+            raise self.corrupt(unit, rows, path, "is missing (deleted?)") from None
+        except ValueError as err:
+            raise self.corrupt(unit, rows, path, str(err)) from None
+        self._check_values(feature, unit, values, path, first_row=rows[0])
+        return values
+
+    def _check_values(self, feature: str, unit: str, values: np.ndarray, path: Path, first_row: int) -> None:
+        bad = bad_rows(values, self.layout.features[feature].logical_dtype)
+        if len(bad):
+            row = first_row + int(bad[0])
+            problem = f"holds NaN, inf or values beyond +-{VALUE_LIMIT:g} (no encoder gives them)"
+            raise self.corrupt(unit, (row, row + 1), path, problem)
+
+    def corrupt(self, unit: str, rows: tuple[int, int] | None, path: Path, problem: str) -> UserError:
+        """The error for a damaged file of a committed unit: the store, the unit, its episode and
+        dataset, the samples (rows [lo, hi) of the unit) and file, and how to extract it again."""
+        spec = next((u for u in self.units() if u.id == unit), None)
+        where = f"unit {unit}"
+        if spec is not None:
+            where += f" (episode {spec.episode_index} of {self.layout.datasets[spec.dataset_index].root})"
+        if rows is not None:
+            where += (
+                f", sample {rows[0]}" if rows[1] - rows[0] == 1 else f", samples {rows[0]}..{rows[1] - 1}"
+            )
+        try:
+            path = path.relative_to(self.path)
+        except ValueError:
+            pass
+        return UserError(
+            f"{self.path}: {where}: {path} {problem}; to extract this unit again, delete "
+            f"{self.ledger.done_path(unit)} and re-run the same `pvi-pipeline extract`"
+        )
 
     def manifest(self):
         """pyarrow.Table of committed samples: unit, dataset_index, episode_index, frame_index,
@@ -437,6 +517,19 @@ class UnitWriter:
         } | extra
         self.store.ledger.mark_done(unit.id, marker)
         return marker
+
+
+def _chunk_coords(array: Any) -> list[tuple[int, ...]]:
+    """Grid coordinates of every chunk file (shard file, for sharded arrays) of a zarr array."""
+    outer = array.metadata.chunk_grid.chunk_shape
+    counts = [-(-size // step) for size, step in zip(array.shape, outer, strict=True)]
+    return list(itertools.product(*(range(n) for n in counts)))
+
+
+def _rows_of(array: Any, coords: tuple[int, ...]) -> tuple[int, int]:
+    """Rows [lo, hi) (samples of the unit) that the chunk or shard file at `coords` holds."""
+    step = array.metadata.chunk_grid.chunk_shape[0]
+    return coords[0] * step, min(array.shape[0], (coords[0] + 1) * step)
 
 
 def _plain_bytes(array: Any) -> bool:

@@ -5,7 +5,13 @@ The reader lives in `lerobot_reader.py`, the writer in `lerobot_writer.py`, shar
 """
 
 from pvi_pipeline.data.lerobot_format import DatasetError
-from pvi_pipeline.data.lerobot_reader import DatasetInfo, iter_episodes, load_episode, open_dataset
+from pvi_pipeline.data.lerobot_reader import (
+    DatasetInfo,
+    iter_episodes,
+    load_episode,
+    open_dataset,
+    verify_episode_files,
+)
 from pvi_pipeline.data.lerobot_writer import DatasetSchema, LeRobotWriter
 from pvi_pipeline.data.video import VideoSpec
 
@@ -18,4 +24,5 @@ __all__ = [
     "iter_episodes",
     "load_episode",
     "open_dataset",
+    "verify_episode_files",
 ]

@@ -75,9 +75,14 @@ def next_chunk_file(chunk_index: int, file_index: int, chunks_size: int = CHUNKS
     return chunk_index, file_index + 1
 
 
+# Every parquet file the writer makes carries a CRC per page, so the reader
+# (`page_checksum_verification=True`) refuses a page whose bytes changed.
+PARQUET_WRITE_OPTIONS = {"compression": "snappy", "use_dictionary": True, "write_page_checksum": True}
+
+
 def write_parquet_atomic(path: Path, table: pa.Table) -> None:
     with replacing(path) as tmp:
-        pq.write_table(table, tmp, compression="snappy", use_dictionary=True)
+        pq.write_table(table, tmp, **PARQUET_WRITE_OPTIONS)
 
 
 def tasks_table(tasks: list[str]) -> pa.Table:

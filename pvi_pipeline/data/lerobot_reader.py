@@ -4,6 +4,19 @@ Each episode is located through the episode metadata (v3.0 `meta/episodes/*.parq
 `meta/episodes.jsonl` + path templates); its rows come from one parquet read and every camera's
 frames from one sequential decode of the episode's time range (reference §4.2). Every problem
 raises `DatasetError(file, episode, field, reason)`.
+
+What is checked, and when:
+- `open_dataset` (metadata only): info.json's totals against the episode metadata; info.json's
+  fps against the first episode's row timestamps and its video streams' frame rate; and, when
+  the writer left a checksum manifest (`meta/pvi_checksums.json`), every metadata file's sha256
+  against it (a stale or edited metadata file is refused).
+- `load_episode`: parquet page checksums (where the writer wrote them), columns, lengths, finite
+  values, timestamps (increasing, at info.json's fps), video frames against rows; then, with a
+  manifest, the sha256 of the episode's data and video files (hashed once per file version, see
+  `checksums.py`), so bytes changed without breaking the format are refused too.
+- `DatasetInfo.identity`: a hash of the content of every file the reader uses (each hashed once
+  per version), so any changed byte gives another identity.
+Datasets without a manifest (older writers, LeRobot's own) are read with every other check.
 """
 
 from __future__ import annotations
@@ -19,13 +32,17 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pvi_pipeline.data import lerobot_format as fmt
+from pvi_pipeline.data.checksums import MANIFEST_FILE, content_hashes, read_manifest
 from pvi_pipeline.data.episode import Episode
 from pvi_pipeline.data.lerobot_format import DatasetError
-from pvi_pipeline.data.video import VideoError, read_video
+from pvi_pipeline.data.video import VideoError, probe_video, read_video
 from pvi_pipeline.schemas.keys import ACTION, IMAGE_PREFIX, OBS_ENV_STATE, OBS_STATE
 
 # LeRobot's default tolerance between a row's timestamp and its video frame's.
 TOLERANCE_S = 1e-4
+# Relative difference between info.json's fps and the rate of the timestamps / video streams
+# that is still the same rate (float32 timestamps are far more exact than this).
+FPS_TOLERANCE = 0.01
 
 
 @dataclass
@@ -59,13 +76,16 @@ class DatasetInfo:
     locations: dict[int, EpisodeLocation] = field(default_factory=dict, repr=False)
     seeds: dict[int, int] = field(default_factory=dict, repr=False)
     info: dict = field(default_factory=dict, repr=False)  # meta/info.json as read
+    # meta/pvi_checksums.json (the writer's sha256 of every file), None when there is none
+    manifest: dict | None = field(default=None, repr=False)
     _identity: str | None = field(default=None, repr=False)
 
     @property
     def identity(self) -> str:
-        """Stable content hash (see `_identity`); computed on first use (stats every file once)."""
+        """Content hash of every file the reader uses (see `_identity`); computed on first use,
+        each file hashed once per version (`checksums.content_hashes`)."""
         if self._identity is None:
-            self._identity = _identity(self.root, self.info, self.locations)
+            self._identity = _identity(self)
         return self._identity
 
     def video_key(self, view: str) -> str:
@@ -124,7 +144,10 @@ def _tasks_v30(root: Path) -> dict[int, str]:
     path = root / "meta" / "tasks.parquet"
     if not path.is_file():
         raise DatasetError(path, None, "tasks", "missing")
-    table = pq.read_table(path)
+    try:
+        table = pq.read_table(path, page_checksum_verification=True)
+    except (pa.ArrowException, OSError) as err:
+        raise DatasetError(path, None, "tasks", f"cannot read parquet ({err})") from err
     names = table.column_names
     # The task string is the pandas index: a column named "task" or "__index_level_0__".
     task_col = "task" if "task" in names else next((n for n in names if n.startswith("__index_level")), None)
@@ -139,7 +162,10 @@ def _locations_v30(root: Path, info: dict, video_keys: list[str]) -> dict[int, E
         raise DatasetError(root / "meta" / "episodes", None, "episodes", "no episode metadata parquet files")
     locs: dict[int, EpisodeLocation] = {}
     for path in files:
-        schema = pq.read_schema(path)
+        try:
+            schema = pq.read_schema(path)
+        except (pa.ArrowException, OSError) as err:
+            raise DatasetError(path, None, "episodes", f"cannot read parquet ({err})") from err
         cols = [c for c in schema.names if not c.startswith("stats/")]
         need = ["episode_index", "length", "data/chunk_index", "data/file_index"]
         need += [
@@ -150,7 +176,11 @@ def _locations_v30(root: Path, info: dict, video_keys: list[str]) -> dict[int, E
         for col in need:
             if col not in cols:
                 raise DatasetError(path, None, col, "column missing from episode metadata")
-        for row in pq.read_table(path, columns=cols).to_pylist():
+        try:
+            rows = pq.read_table(path, columns=cols, page_checksum_verification=True).to_pylist()
+        except (pa.ArrowException, OSError) as err:
+            raise DatasetError(path, None, "episodes", f"cannot read parquet ({err})") from err
+        for row in rows:
             ep = int(row["episode_index"])
             data = root / info["data_path"].format(
                 chunk_index=row["data/chunk_index"], file_index=row["data/file_index"]
@@ -190,22 +220,155 @@ def _locations_v21(root: Path, info: dict, video_keys: list[str]) -> dict[int, E
     return locs
 
 
-def _identity(root: Path, info: dict, locs: dict[int, EpisodeLocation]) -> str:
-    """Hash of info.json, the episode metadata and the size of every data/video file.
+def _metadata_files(root: Path, version: str) -> list[Path]:
+    """The metadata files the reader uses (all that exist), in a fixed order."""
+    meta = root / "meta"
+    if version == fmt.V30:
+        files = [meta / "info.json", meta / "tasks.parquet", *sorted((meta / "episodes").glob("*/*.parquet"))]
+    else:
+        files = [meta / "info.json", meta / "tasks.jsonl", meta / "episodes.jsonl"]
+    return [p for p in [*files, root / fmt.SEEDS_FILE] if p.is_file()]
 
-    Cheap (no decoding), and it changes when an episode is added, removed or rewritten with a
-    different size; it does not change when the folder is copied elsewhere.
-    """
-    h = hashlib.sha256()
-    h.update(json.dumps(info, sort_keys=True).encode())
-    for ep in sorted(locs):
-        loc = locs[ep]
-        paths = [loc.data_path, *(v[0] for v in loc.videos.values())]
-        sizes = [p.stat().st_size if p.exists() else -1 for p in paths]
-        entry = [ep, loc.length, loc.tasks, [str(p.relative_to(root)) for p in paths], sizes]
-        entry.append([[v[1], v[2]] for v in loc.videos.values()])
-        h.update(json.dumps(entry).encode())
-    return h.hexdigest()[:16]
+
+def _episode_files(loc: EpisodeLocation) -> list[tuple[Path, str]]:
+    """(file, field) of every file holding part of an episode: its data parquet and its mp4s."""
+    return [(loc.data_path, "data"), *((v[0], key) for key, v in loc.videos.items())]
+
+
+def _changed(path: Path, episode: int | None, field: str | None) -> DatasetError:
+    return DatasetError(
+        path,
+        episode,
+        field,
+        f"content differs from the sha256 its writer recorded in {MANIFEST_FILE}: the file is "
+        "corrupt or was changed after the writer finished. If the writer was interrupted, re-run it "
+        "(it rebuilds the metadata); to accept a deliberate change, delete that manifest",
+    )
+
+
+def _check_manifest(
+    info: DatasetInfo, files: list[tuple[Path, int | None, str | None]], hashes: dict
+) -> None:
+    """Each (file, episode, field) whose manifest entry disagrees with its hash: DatasetError."""
+    recorded = info.manifest["files"] if info.manifest else {}
+    for path, episode, name in files:
+        want = recorded.get(path.relative_to(info.root).as_posix())
+        if want is None:
+            continue
+        if path not in hashes:
+            raise DatasetError(path, episode, name, f"missing (listed in {MANIFEST_FILE})")
+        if hashes[path] != want.get("sha256"):
+            raise _changed(path, episode, name)
+
+
+def _identity(info: DatasetInfo) -> str:
+    """sha256 (16 hex digits) over the content of every file the reader uses: metadata, data
+    parquets and mp4s, each by its path inside the dataset (so a copy elsewhere keeps it).
+
+    A changed byte anywhere changes it, so a cache built from other content is not reused. It
+    does not refuse a corrupt file: that is each episode's load (`verify_episode_files`), so
+    one damaged file fails only the episodes it holds."""
+    root = info.root
+    streams = dict.fromkeys(p for ep in sorted(info.locations) for p, _ in _episode_files(info.locations[ep]))
+    files = [*_metadata_files(root, info.version), *streams]
+    hashes = content_hashes(root, files)
+    entries = [[p.relative_to(root).as_posix(), hashes.get(p)] for p in files]
+    return hashlib.sha256(json.dumps(entries).encode()).hexdigest()[:16]
+
+
+def verify_episode_files(info: DatasetInfo, episode_index: int) -> None:
+    """The episode's data parquet and mp4s against the sha256 the writer recorded (a no-op for
+    datasets without a manifest); a DatasetError names the file, the episode and the field.
+    Each file is hashed once per version (`checksums.content_hashes`), then it costs a stat."""
+    if info.manifest is None:
+        return
+    files = _episode_files(info.locations[episode_index])
+    hashes = content_hashes(info.root, [p for p, _ in files])
+    _check_manifest(info, [(p, episode_index, name) for p, name in files], hashes)
+
+
+def _check_totals(root: Path, info: dict, locs: dict[int, EpisodeLocation]) -> None:
+    """info.json's total_episodes / total_frames against the episode metadata."""
+    path = root / "meta" / "info.json"
+    listed = {"total_episodes": len(locs), "total_frames": sum(loc.length for loc in locs.values())}
+    for key, value in listed.items():
+        said = info.get(key)
+        if isinstance(said, int) and said != value:
+            raise DatasetError(
+                path,
+                None,
+                key,
+                f"says {said}, the episode metadata gives {value}: the metadata is stale or edited "
+                "(a writer interrupted while finalizing: re-run it)",
+            )
+
+
+def _check_rate(fps: float, timestamp: np.ndarray, path: Path, episode: int) -> None:
+    """The rows' rate (1 / median timestamp step) must be info.json's fps."""
+    if len(timestamp) < 2:
+        return
+    step = float(np.median(np.diff(np.asarray(timestamp, dtype=np.float64))))
+    if step <= 0:
+        return  # not increasing: load_episode says so
+    rate = 1.0 / step
+    if abs(rate - fps) > FPS_TOLERANCE * fps:
+        raise DatasetError(
+            path,
+            episode,
+            "timestamp",
+            f"rows are {rate:.4g} fps (timestamp step {step:.6g} s) but meta/info.json says fps "
+            f"{fps:g}; correct info.json's fps or the timestamps",
+        )
+
+
+def _check_video_rate(fps: float, path: Path, episode: int, key: str) -> None:
+    """A video stream's average frame rate must be info.json's fps (unknown rate: not checked)."""
+    try:
+        rate = probe_video(path)["fps"]
+    except VideoError:
+        return  # unreadable: load_episode names the problem
+    if rate and abs(rate - fps) > FPS_TOLERANCE * fps:
+        raise DatasetError(
+            path, episode, key, f"video stream is {rate:.4g} fps but meta/info.json says fps {fps:g}"
+        )
+
+
+def _first_episode_timestamps(loc: EpisodeLocation) -> np.ndarray | None:
+    """The first episode's timestamps, or None when they cannot be read (load_episode says why)."""
+    try:
+        names = pq.read_schema(loc.data_path).names
+        if "timestamp" not in names:
+            return None
+        filters = [("episode_index", "=", loc.index)] if "episode_index" in names else None
+        table = pq.read_table(
+            loc.data_path, columns=["timestamp"], filters=filters, page_checksum_verification=True
+        )
+    except (pa.ArrowException, OSError):
+        return None
+    return table.column("timestamp").to_numpy()
+
+
+def _check_fps(info: DatasetInfo) -> None:
+    """info.json's fps against the first episode's timestamps and video streams (every other
+    episode's timestamps are checked when it is loaded)."""
+    if not info.episodes:
+        return
+    loc = info.locations[info.episodes[0]]
+    timestamp = _first_episode_timestamps(loc)
+    if timestamp is not None:
+        _check_rate(info.fps, np.sort(timestamp), loc.data_path, loc.index)
+    for key, (path, _, _) in loc.videos.items():
+        if path.is_file():
+            _check_video_rate(info.fps, path, loc.index, key)
+
+
+def _check_metadata(info: DatasetInfo) -> None:
+    """With a manifest: every metadata file the reader uses is the one the writer recorded."""
+    if info.manifest is None:
+        return
+    files = _metadata_files(info.root, info.version)
+    hashes = content_hashes(info.root, files, persist=False)  # small files; opening writes nothing
+    _check_manifest(info, [(p, None, None) for p in files], hashes)
 
 
 def open_dataset(path: str | Path) -> DatasetInfo:
@@ -239,9 +402,10 @@ def open_dataset(path: str | Path) -> DatasetInfo:
             if row.get("seed") is not None:
                 seeds[int(row["episode_index"])] = int(row["seed"])
     fps = float(info["fps"])
-    if fps <= 0:
+    if not np.isfinite(fps) or fps <= 0:
         raise DatasetError(root / "meta" / "info.json", None, "fps", f"must be > 0, got {fps}")
-    return DatasetInfo(
+    _check_totals(root, info, locs)
+    opened = DatasetInfo(
         root=root,
         version=version,
         fps=fps,
@@ -253,7 +417,11 @@ def open_dataset(path: str | Path) -> DatasetInfo:
         locations=locs,
         seeds=seeds,
         info=info,
+        manifest=read_manifest(root),
     )
+    _check_fps(opened)
+    _check_metadata(opened)
+    return opened
 
 
 # ---------------------------------------------------------------------------- load
@@ -290,10 +458,9 @@ def _read_rows(info: DatasetInfo, loc: EpisodeLocation) -> pa.Table:
         for col in (OBS_STATE, ACTION, "timestamp"):
             if col not in names:
                 raise DatasetError(path, loc.index, col, f"column missing from data parquet (has {names})")
-        if "episode_index" in names:
-            table = pq.read_table(path, filters=[("episode_index", "=", loc.index)])
-        else:
-            table = pq.read_table(path)
+        # page_checksum_verification: the CRC of every page read (files written with them)
+        filters = [("episode_index", "=", loc.index)] if "episode_index" in names else None
+        table = pq.read_table(path, filters=filters, page_checksum_verification=True)
     except (pa.ArrowException, OSError) as err:
         raise DatasetError(path, loc.index, "data", f"cannot read parquet ({err})") from err
     if "frame_index" in table.column_names:
@@ -340,6 +507,7 @@ def load_episode(
     if (steps <= 0).any():
         bad = int(np.argmax(steps <= 0)) + 1
         raise DatasetError(dpath, ep, "timestamp", f"not strictly increasing at frame {bad}")
+    _check_rate(info.fps, timestamp, dpath, ep)
 
     task_index = int(table.column("task_index")[0].as_py()) if "task_index" in table.column_names else 0
     if info.tasks and task_index not in info.tasks:
@@ -376,6 +544,7 @@ def load_episode(
                 vpath, ep, key, f"frames are {list(video.frames.shape[1:])}, info.json says {shape}"
             )
         frames[view] = video.frames
+    verify_episode_files(info, ep)  # last: a file that breaks the format has its own message above
 
     return Episode(
         index=ep,

@@ -21,8 +21,14 @@ temp files are swept. An episode is therefore never half-visible or duplicated, 
 run continues at the next episode index with the result of an uninterrupted run. `finalize()`
 (also on context exit after an exception) rebuilds `meta/info.json`, `meta/tasks.parquet`,
 `meta/episodes/...parquet`, `meta/stats.json` and `meta/pvi_seeds.json` from the commit records
-only. A lock file (`meta/pvi_writer.lock`, flock) keeps a second process from writing the same
-folder; it is removed on close.
+only, then, last, the checksum manifest `meta/pvi_checksums.json`: a kill anywhere in between
+leaves a manifest that no longer matches, so the reader refuses the metadata and the next
+writer (e.g. the re-run `demos`) rebuilds it (`metadata_is_current`). A lock file
+(`meta/pvi_writer.lock`, flock) keeps a second process from writing the same folder; it is
+removed on close.
+
+Integrity: every parquet page carries a CRC (`write_page_checksum`), and each commit record
+holds the sha256 of the files as written, which the manifest collects for the reader.
 
 Stats are LeRobot's (`pvi_pipeline.data.stats`): per episode for every feature (vectors,
 cameras per channel [3, 1, 1], and the index columns timestamp, frame_index, episode_index,
@@ -47,6 +53,7 @@ import pyarrow.parquet as pq
 
 from pvi_pipeline.atomic import replacing, temp_path, write_json_atomic
 from pvi_pipeline.data import lerobot_format as fmt
+from pvi_pipeline.data.checksums import MANIFEST_FILE, file_sha256, read_manifest
 from pvi_pipeline.data.lerobot_format import DatasetError
 from pvi_pipeline.data.stats import aggregate_stats, column_stats, compute_stats, image_stats
 from pvi_pipeline.data.video import VideoError, VideoSpec, concat_videos, write_video
@@ -132,6 +139,41 @@ def _nested_float_type(value) -> pa.DataType:
     for _ in range(np.ndim(value)):
         t = pa.list_(t)
     return t
+
+
+def metadata_is_current(root: str | Path) -> bool:
+    """Whether the last `finalize` covered every committed episode and nothing it listed changed
+    since: the manifest's episode count is the commit records', each metadata file hashes as it
+    recorded, and the data and video files are the ones it lists, at its sizes (an episode
+    committed but not finalized grows a file or adds one). Reads only; needs no writer lock."""
+    root = Path(root)
+    try:
+        manifest = read_manifest(root)
+    except DatasetError:
+        return False
+    records = committed_records(root)
+    if manifest is None or not records or manifest.get("episodes") != len(records):
+        return False
+    listed = manifest["files"]
+    if _stream_files(root) != {rel for rel in listed if not rel.startswith("meta/")}:
+        return False
+    for rel, want in listed.items():
+        path = root / rel
+        if not path.is_file() or path.stat().st_size != want.get("bytes"):
+            return False
+        if rel.startswith("meta/") and file_sha256(path) != want.get("sha256"):
+            return False
+    return True
+
+
+def _stream_files(root: Path) -> set[str]:
+    """The data and video files under root (`chunk-*/file-*`, as the writer names them)."""
+    found = set()
+    for base in ("data", "videos"):
+        for path in (root / base).rglob("file-*") if (root / base).is_dir() else ():
+            if path.is_file() and path.parent.name.startswith("chunk-"):
+                found.add(path.relative_to(root).as_posix())
+    return found
 
 
 def committed_records(root: str | Path) -> list[dict]:
@@ -312,7 +354,7 @@ class LeRobotWriter:
         schema = self._data_schema()
         want = sum(r["length"] for r in recs)
         try:
-            table = pq.read_table(path, columns=schema.names).cast(schema)
+            table = pq.read_table(path, columns=schema.names, page_checksum_verification=True).cast(schema)
         except (pa.ArrowException, OSError, KeyError) as err:
             raise DatasetError(
                 path, recs[-1]["episode_index"], "data", f"cannot read parquet ({err})"
@@ -341,9 +383,19 @@ class LeRobotWriter:
         `episode_index` filter skips the other episodes by row-group statistics)."""
         schema = self._data_schema()
         with replacing(path) as tmp:
-            with pq.ParquetWriter(tmp, schema, compression="snappy", use_dictionary=True) as writer:
+            with pq.ParquetWriter(tmp, schema, **fmt.PARQUET_WRITE_OPTIONS) as writer:
                 for t in tables:
                     writer.write_table(t.cast(schema).combine_chunks(), row_group_size=max(1, t.num_rows))
+
+    def _committed_files(self) -> dict[Path, tuple[str | None, dict]]:
+        """Every data and video file of the committed episodes -> (stream key, the entry of the
+        last commit record that names it: the file's committed state)."""
+        files: dict[Path, tuple[str | None, dict]] = {}
+        for rec in self._records:  # later records overwrite
+            files[self._data_path(rec["data"])] = (None, rec["data"])
+            for key, entry in rec["videos"].items():
+                files[self._video_path(key, entry)] = (key, entry)
+        return files
 
     def _recover(self) -> None:
         """Bring every file under data/ and videos/ back to what the commit records say.
@@ -353,11 +405,7 @@ class LeRobotWriter:
         its last commit record saw holds an uncommitted episode and is cut back to the committed
         episodes (rewritten whole under a temp name and renamed). LeRobot globs
         data/*/*.parquet, so no row may exist that the metadata does not list."""
-        expected: dict[Path, tuple[str | None, dict]] = {}
-        for rec in self._records:  # later records overwrite: each file's last committed state
-            expected[self._data_path(rec["data"])] = (None, rec["data"])
-            for key, entry in rec["videos"].items():
-                expected[self._video_path(key, entry)] = (key, entry)
+        expected = self._committed_files()
         for base in (self.root / "data", self.root / "videos"):
             if not base.is_dir():
                 continue
@@ -501,6 +549,7 @@ class LeRobotWriter:
                 "from_frame": first,
                 "to_frame": first + n,
                 "file_bytes": final.stat().st_size,
+                "sha256": file_sha256(final),
                 "stats": image_stats(frames[view]),
             }
 
@@ -536,6 +585,7 @@ class LeRobotWriter:
                 "from_row": first_row,
                 "file_rows": first_row + n,
                 "file_bytes": data_path.stat().st_size,
+                "sha256": file_sha256(data_path),
             },
             "dataset_from_index": start,
             "dataset_to_index": start + n,
@@ -637,18 +687,21 @@ class LeRobotWriter:
         return pa.table({c: pa.array(v, types[c]) for c, v in cols.items()})
 
     def finalize(self) -> Path:
-        """Rebuild every metadata file from the commit records; `meta/info.json` is written last."""
+        """Rebuild every metadata file from the commit records, then the checksum manifest.
+
+        Each file is replaced atomically, but a kill between two of them leaves metadata of
+        different commits: the manifest, written last, is what says the metadata is complete
+        (`metadata_is_current`), and the reader refuses metadata files it does not list as they
+        are. Re-opening the writer and closing it rebuilds them all."""
         self._recover()
         if not self._records:
             return self.root
         tasks = self._tasks()
         meta = self.root / "meta"
         stats = [self._episode_stats(r) for r in self._records]
+        episodes_path = self.root / fmt.EPISODES_PATH_V30.format(chunk_index=0, file_index=0)
         fmt.write_parquet_atomic(meta / "tasks.parquet", fmt.tasks_table(tasks))
-        fmt.write_parquet_atomic(
-            self.root / fmt.EPISODES_PATH_V30.format(chunk_index=0, file_index=0),
-            self._episodes_table(tasks, stats),
-        )
+        fmt.write_parquet_atomic(episodes_path, self._episodes_table(tasks, stats))
         # LeRobot's aggregate_stats over the per-episode stats (min/max exact, mean/std pooled,
         # quantiles count-weighted averages of the episodes').
         write_json_atomic(meta / "stats.json", {k: aggregate_stats([s[k] for s in stats]) for k in stats[0]})
@@ -659,9 +712,38 @@ class LeRobotWriter:
             ]
         }
         write_json_atomic(self.root / fmt.SEEDS_FILE, seeds)
+        write_json_atomic(meta / "info.json", self._info(tasks))
+        metadata = [meta / "tasks.parquet", episodes_path, meta / "stats.json", self.root / fmt.SEEDS_FILE]
+        self._write_manifest([*metadata, meta / "info.json"])
+        return self.root
+
+    def _write_manifest(self, metadata: list[Path]) -> None:
+        """`meta/pvi_checksums.json`: the size and sha256 of every data and video file (as their
+        last commit records have them, recorded when written) and of the metadata just written,
+        and the episode count they cover."""
+        files: dict[str, dict] = {}
+        for path, (_, entry) in self._committed_files().items():
+            if "sha256" in entry and "file_bytes" in entry:
+                files[self._relative(path)] = {"bytes": entry["file_bytes"], "sha256": entry["sha256"]}
+            else:  # a record of an older writer: hash the file as it is now
+                files[self._relative(path)] = {"bytes": path.stat().st_size, "sha256": file_sha256(path)}
+        for path in metadata:
+            files[self._relative(path)] = {"bytes": path.stat().st_size, "sha256": file_sha256(path)}
+        manifest = {
+            "episodes": len(self._records),
+            "frames": self._records[-1]["dataset_to_index"],
+            "files": dict(sorted(files.items())),
+        }
+        write_json_atomic(self.root / MANIFEST_FILE, manifest)
+
+    def _relative(self, path: Path) -> str:
+        return path.relative_to(self.root).as_posix()
+
+    def _info(self, tasks: list[str]) -> dict:
+        """meta/info.json of the committed episodes."""
         total = self._records[-1]["dataset_to_index"]
         s = self.schema
-        info = {
+        return {
             "codebase_version": fmt.V30,
             "robot_type": s.robot_type,
             "total_episodes": len(self._records),
@@ -676,8 +758,6 @@ class LeRobotWriter:
             "video_path": fmt.VIDEO_PATH_V30 if s.views else None,
             "features": self._features(),
         }
-        write_json_atomic(meta / "info.json", info)
-        return self.root
 
     def __enter__(self) -> LeRobotWriter:
         return self

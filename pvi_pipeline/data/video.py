@@ -169,18 +169,24 @@ def read_video(
 
 
 def probe_video(path: str | Path) -> dict:
-    """Codec, pixel format, size and frame rate of the first video stream (LeRobot `info` block)."""
-    with av.open(str(path), mode="r") as container:
-        stream = container.streams.video[0]
-        ctx = stream.codec_context
-        return {
-            "codec": ctx.name,
-            "pix_fmt": ctx.pix_fmt,
-            "height": ctx.height,
-            "width": ctx.width,
-            "fps": float(stream.average_rate) if stream.average_rate else None,
-            "frames": stream.frames,
-        }
+    """Codec, pixel format, size and frame rate of the first video stream (LeRobot `info` block).
+    Raises `VideoError` for a missing or unreadable file."""
+    try:
+        with av.open(str(path), mode="r") as container:
+            if not container.streams.video:
+                raise VideoError(path, "no video stream")
+            stream = container.streams.video[0]
+            ctx = stream.codec_context
+            return {
+                "codec": ctx.name,
+                "pix_fmt": ctx.pix_fmt,
+                "height": ctx.height,
+                "width": ctx.width,
+                "fps": float(stream.average_rate) if stream.average_rate else None,
+                "frames": stream.frames,
+            }
+    except av.error.FFmpegError as err:
+        raise VideoError(path, f"cannot open ({type(err).__name__}: {err.strerror})") from err
 
 
 def _stream_params(stream) -> tuple:

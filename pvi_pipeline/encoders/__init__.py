@@ -11,7 +11,13 @@ spec = checkpoint_spec("vjepa2-tiny")             # + identity (weights hashed),
 
 from pvi_pipeline.encoders.base import ENCODER_CLASSES, FrozenEncoder
 from pvi_pipeline.encoders.presets import list_presets
-from pvi_pipeline.encoders.registry import checkpoint_spec, load_encoder, spec_from_preset
+from pvi_pipeline.encoders.registry import (
+    check_encoder_name,
+    check_vlm_name,
+    checkpoint_spec,
+    load_encoder,
+    spec_from_preset,
+)
 from pvi_pipeline.encoders.spec import EncoderSpec, Preprocessing
 from pvi_pipeline.encoders.vlm import VLMEncoder, VLMSpec, load_vlm
 
@@ -22,6 +28,8 @@ __all__ = [
     "Preprocessing",
     "VLMEncoder",
     "VLMSpec",
+    "check_encoder_name",
+    "check_vlm_name",
     "checkpoint_spec",
     "list_presets",
     "load_encoder",

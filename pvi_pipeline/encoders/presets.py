@@ -18,7 +18,7 @@ import hashlib
 import json
 import os
 import shutil
-import tempfile
+import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -184,9 +184,13 @@ def materialize(
     if final.is_dir():
         return final
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{recipe_hash}.tmp-", dir=final.parent))
+    # mkdir, not tempfile.mkdtemp: its 0700 folder would keep the preset from the team sharing
+    # PVI_HOME; mkdir applies the user's umask like every other folder we create.
+    tmp = final.parent / f".{recipe_hash}.tmp-{uuid.uuid4().hex[:12]}"
+    tmp.mkdir()
     try:
         write(tmp)
+        _share_like_umask(tmp)
         os.rename(tmp, final)
     except OSError:
         if not final.is_dir():
@@ -195,6 +199,30 @@ def materialize(
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return final
+
+
+def _umask() -> int:
+    """This process's umask, read without changing it where /proc says it (Linux)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def _share_like_umask(folder: Path) -> None:
+    """Give the files under `folder` the modes a plain open() would: safetensors writes its files
+    0600, which would keep the preset from the team sharing PVI_HOME."""
+    mask = _umask()
+    for dirpath, dirs, files in os.walk(folder):
+        for name in files:
+            os.chmod(os.path.join(dirpath, name), 0o666 & ~mask)
+        for name in dirs:
+            os.chmod(os.path.join(dirpath, name), 0o777 & ~mask)
 
 
 @contextlib.contextmanager

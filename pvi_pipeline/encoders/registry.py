@@ -10,6 +10,7 @@ import torch
 # Importing the encoder modules registers their classes in ENCODER_CLASSES.
 from pvi_pipeline.encoders import dinov2, vjepa2  # noqa: F401
 from pvi_pipeline.encoders.base import ENCODER_CLASSES, FrozenEncoder
+from pvi_pipeline.encoders.names import did_you_mean
 from pvi_pipeline.encoders.presets import (
     PRESETS,
     VLM_PRESET_NAMES,
@@ -36,9 +37,35 @@ def _encoder_class(model_type: str, where: str) -> type[FrozenEncoder]:
         ) from None
 
 
-def _unknown_name(name: str) -> UserError:
+def _unknown_name(name: str, flag: str = "encoder") -> UserError:
+    encoders = sorted(PRESETS)
     return UserError(
-        f"encoder {name!r}: not a preset and not a local folder. Presets: {', '.join(list_presets())}"
+        f"{flag} {name!r}: not a preset and not a local folder (encoder presets: "
+        f"{', '.join(encoders)}){did_you_mean(name, [*encoders, *VLM_PRESET_NAMES])}"
+    )
+
+
+def check_encoder_name(name: str, flag: str = "--encoder") -> str:
+    """`name` if it is an encoder preset or a local encoder folder; else a UserError naming the
+    flag, with the closest preset (a VLM given here is pointed to --vlm)."""
+    if name in VLM_PRESET_NAMES or _is_vlm_folder(name):
+        raise UserError(f"{flag} {name!r} is a VLM, not an image/video encoder; pass it as --vlm {name}")
+    if name in PRESETS or Path(name).is_dir():
+        return name
+    raise _unknown_name(name, flag)
+
+
+def check_vlm_name(name: str, flag: str = "--vlm") -> str:
+    """`name` if it is a VLM preset or a local VLM folder; else a UserError that says VLM, names
+    the flag and suggests the closest VLM preset (an encoder given here is pointed to --encoder)."""
+    if name in VLM_PRESET_NAMES or _is_vlm_folder(name):
+        return name
+    if name in PRESETS:
+        raise UserError(f"{flag} {name!r} is an image/video encoder, not a VLM; pass it as --encoder {name}")
+    what = "a local folder without a VLM config.json" if Path(name).is_dir() else "not a VLM preset"
+    raise UserError(
+        f"{flag} {name!r}: {what} (VLM presets: {', '.join(VLM_PRESET_NAMES)}; 'none' stores no "
+        f"VLM embeddings){did_you_mean(name, VLM_PRESET_NAMES)}"
     )
 
 
@@ -199,7 +226,9 @@ def checkpoint_spec(
 def _is_vlm_folder(name: str) -> bool:
     from pvi_pipeline.encoders.vlm import MODEL_TYPE
 
-    return Path(name).is_dir() and read_config(Path(name))["model_type"] == MODEL_TYPE
+    if not (Path(name) / "config.json").is_file():
+        return False
+    return read_config(Path(name))["model_type"] == MODEL_TYPE
 
 
 def spec_from_preset(
@@ -247,6 +276,8 @@ def spec_from_preset(
 
 __all__ = [
     "EncoderSpec",
+    "check_encoder_name",
+    "check_vlm_name",
     "checkpoint_spec",
     "list_presets",
     "load_encoder",

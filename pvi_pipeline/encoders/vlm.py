@@ -431,7 +431,12 @@ def resolve_vlm_folder(name: str, checkpoint: str | Path | None, home: str | Pat
         return checkpoint_dir(Preset(name, VLM_GROOT_N15, tiny=False, hf_repo=VLM_HF_REPO), checkpoint), name
     if Path(name).is_dir():
         return Path(name), ""
-    raise UserError(f"VLM {name!r}: not a preset ({', '.join(VLM_PRESETS)}) and not a local folder")
+    from pvi_pipeline.encoders.names import did_you_mean
+
+    raise UserError(
+        f"VLM {name!r}: not a preset ({', '.join(VLM_PRESETS)}) and not a local folder"
+        f"{did_you_mean(name, VLM_PRESETS)}"
+    )
 
 
 def _folder_spec(

@@ -13,11 +13,11 @@ from pvi_pipeline.errors import UserError
 
 EVAL_CONFIG_FILE = "eval_config.json"
 
-# Executing chunks as predicted (sanity policies, --server, `--temporal-ensemble off`): 8 of the
+# Executing chunks as predicted (sanity policies, `--temporal-ensemble off`): 8 of the
 # 16 actions beat 4 on the same heads (28/30 vs 23/30, 35 vs 27/50; docs/results.md §2-3) and
 # halve the policy calls.
 DEFAULT_ACTION_STEPS = 8
-# A run evaluated in-process: ACT's averaging of overlapping chunks, re-planning every 4 steps.
+# A run (in-process or served): ACT's averaging of overlapping chunks, re-planning every 4 steps.
 # It lifted every trained policy it was measured on (press_button low-dim 43 -> 48/50,
 # transfer_cube 35 -> 44/50, cued_pick 1 -> 19/50; docs/results.md).
 ENSEMBLE_ACTION_STEPS = 4
@@ -72,9 +72,9 @@ class EvalConfig(BaseModel):
             raise ValueError(f"--run and --policy {self.policy} are exclusive")
         if self.policy != "run" and self.server:
             raise ValueError(f"--server and --policy {self.policy} are exclusive")
-        if self.temporal_ensemble is not None and (self.server or self.policy != "run"):
+        if self.temporal_ensemble is not None and self.policy != "run":
             raise ValueError(
-                "--temporal-ensemble applies to a run evaluated in-process (not --server or --policy)"
+                f"--temporal-ensemble applies to a run evaluated in-process or served, not to --policy {self.policy}"
             )
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"tasks listed twice: {self.tasks}")
@@ -90,8 +90,9 @@ def resolve_execution(
 ) -> tuple[int, float | None]:
     """(actions per chunk, ensemble weight decay m or None) from `eval`'s options.
 
-    `ensembles`: the policy is a run evaluated in-process (only it can average chunks). Unset
-    options take the measured defaults: 4 ensembled steps for such a run, else 8 as predicted.
+    `ensembles`: the policy is a trained run, in-process or served (sanity policies do not average
+    chunks). Unset options take the measured defaults: 4 ensembled steps for a run, else 8 as
+    predicted; `eval --server` sends them with every reset, so it executes what in-process eval does.
     `temporal_ensemble` is a decay m (e.g. "0.01") or "off".
     """
     if temporal_ensemble is None:
@@ -128,12 +129,12 @@ def save_or_check_config(cfg: EvalConfig, extra: dict) -> None:
         )
         if diff:
             changes = ", ".join(f"{k}: {old_cfg.get(k)!r} -> {new['config'].get(k)!r}" for k in diff)
-            hint = "use another --out"
+            hint = "use another --out, or pass --overwrite to discard its rollouts and start over"
             if set(diff) <= {"action_steps", "temporal_ensemble"}:  # e.g. made before the default changed
                 te = old_cfg.get("temporal_ensemble")
                 hint = (
                     f"to continue it pass --action-steps {old_cfg.get('action_steps')} --temporal-ensemble "
-                    f"{'off' if te is None else te}, or use another --out"
+                    f"{'off' if te is None else te}, or use another --out, or pass --overwrite to start over"
                 )
             raise UserError(f"{path}: this folder holds a different eval ({changes}); {hint}")
         was, now = old.get("checkpoint"), new.get("checkpoint")

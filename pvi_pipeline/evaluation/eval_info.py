@@ -5,7 +5,9 @@ Keys as LeRobot writes them: `per_episode` (+ `aggregated`) for a single task, a
 always written. Rewards: the tasks have no dense reward, so `sum_reward` and `max_reward` are the
 sparse terminal reward (1.0 on success, else 0.0). Added fields are marked in the docstrings:
 `task`, `steps`, `in_training_tasks`, Wilson intervals (`pc_success_ci95`, percent), the task's
-`outcome` per episode and `outcome_rates` per task (each boolean outcome as k/n with its interval).
+`outcome` per episode and `outcome_rates` per task (each boolean outcome as k/n with its interval),
+and `n_aborted` (rollouts stopped on a non-finite action, counted as failures) per task and overall
+with `aborted` at the top: {"n", "of", "first": {"task", "episode_ix", "seed", "reason"} or None}.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ def _summary(rows: list[dict]) -> dict:
         "pc_success": 100.0 * k / n if n else float("nan"),
         "n_episodes": n,
         "n_success": k,  # added
+        "n_aborted": sum(bool(r.get("aborted")) for r in rows),  # added
         "pc_success_ci95": [100.0 * lo, 100.0 * hi],  # added: Wilson score interval, percent
         "video_paths": [r["video"] for r in rows if r["video"]],
     }
@@ -47,6 +50,22 @@ def outcome_rates(outcomes: list[dict]) -> dict:
         lo, hi = wilson_interval(k, n)
         rates[key] = {"n": k, "of": n, "pc": 100.0 * k / n, "ci95": [100.0 * lo, 100.0 * hi]}
     return rates
+
+
+def aborted_summary(rows: list[dict]) -> dict:
+    """How many rollouts were aborted (a diverged policy), and the first one's task, seed and
+    reason (rows in table order: task order, then episode)."""
+    aborted = [r for r in rows if r.get("aborted")]
+    first = None
+    if aborted:
+        r = aborted[0]
+        first = {
+            "task": r["task"],
+            "episode_ix": r["episode_ix"],
+            "seed": r["seed"],
+            "reason": r.get("abort_reason") or "non-finite action",
+        }
+    return {"n": len(aborted), "of": len(rows), "first": first}
 
 
 def build_eval_info(table: pa.Table, task_groups: dict[str, str], eval_s: float) -> dict:
@@ -65,6 +84,7 @@ def build_eval_info(table: pa.Table, task_groups: dict[str, str], eval_s: float)
             "success": bool(r["success"]),
             "seed": r["seed"],
             "steps": r["steps"],  # added
+            "aborted": bool(r.get("aborted")),  # added
             "outcome": parse_outcome(r),  # added
         }
         for r in rows
@@ -92,6 +112,7 @@ def build_eval_info(table: pa.Table, task_groups: dict[str, str], eval_s: float)
         k: overall[k] for k in ("avg_sum_reward", "avg_max_reward", "pc_success", "eval_s", "eval_ep_s")
     }
     return {
+        "aborted": aborted_summary(rows),  # added
         "per_episode": per_episode,
         "aggregated": aggregated,
         "per_task": per_task,

@@ -7,7 +7,9 @@ paper's Table 1 (average success and Δ vs the baseline in percentage points), e
 Wilson 95 % interval so small differences are not over-read, and a last column with each task's
 chance floor (how often zero/random/jitter policies "succeed", `pvi_pipeline.sim.floors`); (2) the
 parameter breakdown of each run; (3) links to `success.png` (bars with Wilson error bars) and
-`loss.png` (each run's metrics.jsonl). Each column is labelled by its eval folder's name.
+`loss.png` (each run's metrics.jsonl). Each column is labelled by its eval folder's name. An
+eval with aborted rollouts (a policy that produced non-finite actions) is marked in its cells and
+listed under the table. Every file is written atomically: a killed report leaves the previous one.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pvi_pipeline.atomic import replacing, write_text_atomic
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.evaluation.config import load_eval_config
 from pvi_pipeline.evaluation.eval_info import outcome_rates
@@ -25,6 +28,7 @@ from pvi_pipeline.evaluation.rollouts import parse_outcome, read_rollouts
 from pvi_pipeline.evaluation.wilson import wilson_interval
 
 UNSEEN_MARK = "†"
+ABORTED_MARK = "⚠"
 FLOOR_COLUMN = "chance floor"
 CEILING_COLUMN = "current-frame ceiling"
 
@@ -34,6 +38,7 @@ class TaskResult:
     successes: int
     n: int
     in_training_tasks: bool
+    aborted: int = 0  # rollouts stopped on a non-finite action (counted as failures)
 
     @property
     def pc(self) -> float:
@@ -61,6 +66,11 @@ class EvalSummary:
     success_given: dict[str, dict[str, tuple[int, int]]] = field(default_factory=dict)
     # task -> "cue=left went_for=right" -> rollouts: the combinations of its text outcomes
     outcome_counts: dict[str, dict[str, int]] = field(default_factory=dict)
+    first_abort: str = ""  # "task episode i: reason" of the first aborted rollout, "" if none
+
+    @property
+    def aborted(self) -> int:
+        return sum(r.aborted for r in self.tasks.values())
 
     @property
     def average(self) -> float:
@@ -80,7 +90,9 @@ def load_eval_dir(path: str | Path) -> EvalSummary:
         res = tasks.setdefault(r["task"], TaskResult(0, 0, bool(r["in_training_tasks"])))
         res.successes += int(r["success"])
         res.n += 1
-    run = saved.get("run") or saved.get("config", {}).get("run")
+        res.aborted += int(bool(r["aborted"]))
+    # "run": the folder eval read (None for a served run known by name only); older evals lack it
+    run = saved["run"] if "run" in saved else saved.get("config", {}).get("run")
     per_task = {
         t: [(parse_outcome(r), bool(r["success"])) for r in rows if r["task"] == t and r.get("outcome")]
         for t in tasks
@@ -98,7 +110,26 @@ def load_eval_dir(path: str | Path) -> EvalSummary:
             t: {key: _success_where(per_task[t], key) for key in rates} for t, rates in outcomes.items()
         },
         outcome_counts={t: counts for t, o in outcomes_of.items() if (counts := _text_outcome_counts(o))},
+        first_abort=_first_abort(rows),
     )
+
+
+def _first_abort(rows: list[dict]) -> str:
+    for r in rows:
+        if r["aborted"]:
+            return f"`{r['task']}` episode {r['episode_ix']}: {r.get('abort_reason') or 'non-finite action'}"
+    return ""
+
+
+def aborted_lines(evals: list[EvalSummary]) -> list[str]:
+    """One warning per eval with aborted rollouts (its success rate measures a diverged policy)."""
+    lines = [
+        f"- {ABORTED_MARK} {e.label}: {e.aborted} of {sum(r.n for r in e.tasks.values())} rollouts aborted "
+        f"on a non-finite action, counted as failures (first: {e.first_abort})"
+        for e in evals
+        if e.aborted
+    ]
+    return [*lines, ""] if lines else []
 
 
 def _success_where(pairs: list[tuple[dict, bool]], key: str) -> tuple[int, int]:
@@ -182,6 +213,8 @@ def success_table(evals: list[EvalSummary], baseline: str) -> str:
                 continue
             lo, hi = r.ci95
             mark = f" {UNSEEN_MARK}" if not r.in_training_tasks else ""
+            if r.aborted:
+                mark += f" {ABORTED_MARK} {r.aborted} aborted"
             others = [x.tasks[task] for x in evals if task in x.tasks and x is not e]
             value = f"**{r.pc:.1f}**" if _clearly_best(r, others) else f"{r.pc:.1f}"
             cells.append(f"{value} [{lo:.0f}–{hi:.0f}] ({r.successes}/{r.n}){mark}")
@@ -199,8 +232,10 @@ def success_table(evals: list[EvalSummary], baseline: str) -> str:
 
 
 def column_title(e: EvalSummary) -> str:
-    """`label (method)`, or the label alone when it already is the method's name."""
-    return e.label if e.label == e.method else f"{e.label} ({e.method})"
+    """`label (method)`, or the label alone when it already is the method's name; marked when
+    some of its rollouts were aborted."""
+    title = e.label if e.label == e.method else f"{e.label} ({e.method})"
+    return f"{title} {ABORTED_MARK}" if e.aborted else title
 
 
 def _clearly_best(r: TaskResult, others: list[TaskResult]) -> bool:
@@ -247,7 +282,7 @@ def param_table(evals: list[EvalSummary]) -> str:
     encoder, Plug-in branch, total; trainable | total), via `models.params.param_breakdown`."""
     columns = {e.label: run_param_breakdown(e.run) for e in evals if e.run is not None}
     if not columns:
-        return "_No trained runs among the evals (sanity policies only)._"
+        return "_No run folders among the evals (sanity policies, or served runs evaluated without --run)._"
     from pvi_pipeline.models.params import ROWS
 
     lines = [
@@ -350,9 +385,19 @@ def plot_success(evals: list[EvalSummary], path: Path) -> Path:
     ax.set_ylabel("success (%)  [Wilson 95% CI]")
     # Beside the axes, not over the bars: a study with many runs has bars up to its top.
     ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    _save_figure(fig, path, dpi=120, bbox_inches="tight")
     return path
+
+
+def _save_figure(fig, path: Path, **options) -> None:
+    """savefig through a temp file: a kill or an error mid-write leaves the previous PNG."""
+    import matplotlib.pyplot as plt
+
+    try:
+        with replacing(path, suffix=".tmp.png") as tmp:
+            fig.savefig(tmp, format="png", **options)
+    finally:
+        plt.close(fig)
 
 
 def loss_curves(evals: list[EvalSummary]) -> dict[str, tuple[list[int], list[float]]]:
@@ -406,11 +451,7 @@ def plot_losses(evals: list[EvalSummary], path: Path) -> Path | None:
     curves = loss_curves(evals)
     if not curves:
         return None
-    import matplotlib.pyplot as plt
-
-    fig = loss_figure(curves)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save_figure(loss_figure(curves), path, dpi=120)
     return path
 
 
@@ -469,6 +510,7 @@ def build_report(eval_dirs: list[str | Path], out: str | Path, baseline: str | N
         "",
         success_table(evals, baseline),
         "",
+        *aborted_lines(evals),
         "![success per task](success.png)",
         "",
         *_outcome_section(evals),
@@ -489,13 +531,16 @@ def build_report(eval_dirs: list[str | Path], out: str | Path, baseline: str | N
         "",
     ]
     report = out / "report.md"
-    report.write_text("\n".join(parts))
-    (out / "report.json").write_text(
+    write_text_atomic(report, "\n".join(parts))
+    write_text_atomic(
+        out / "report.json",
         json.dumps(
             {
                 e.label: {
                     "method": e.method,
                     "average": e.average,
+                    "aborted": e.aborted,
+                    "first_abort": e.first_abort or None,
                     "tasks": {
                         t: {
                             "successes": r.successes,
@@ -503,6 +548,7 @@ def build_report(eval_dirs: list[str | Path], out: str | Path, baseline: str | N
                             "pc_success": r.pc,
                             "ci95": r.ci95,
                             "in_training_tasks": r.in_training_tasks,
+                            "aborted": r.aborted,
                             "chance_floor": _floor_json(t),
                         }
                         for t, r in e.tasks.items()
@@ -517,6 +563,6 @@ def build_report(eval_dirs: list[str | Path], out: str | Path, baseline: str | N
                 for e in evals
             },
             indent=2,
-        )
+        ),
     )
     return report

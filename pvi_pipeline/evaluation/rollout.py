@@ -26,6 +26,18 @@ class RolloutResult:
     frames: np.ndarray | None = None
     aborted: bool = False  # the policy produced a non-finite action: the rollout failed there
     outcome: dict = field(default_factory=dict)  # the task's `outcome()` when the rollout stopped
+    abort_reason: str = ""  # why it was aborted ("" when it was not), e.g. "step 3: non-finite action"
+
+
+class PolicyDiverged(Exception):
+    """The policy has no finite action for this step (a served policy says so instead of sending
+    NaN). `run_rollout` ends the rollout as aborted, as it does for a non-finite action."""
+
+
+def non_finite_reason(action: np.ndarray) -> str | None:
+    """The reason "non-finite action (k of n values NaN/inf)", or None for a finite action."""
+    bad = int(np.count_nonzero(~np.isfinite(action)))
+    return f"non-finite action ({bad} of {action.size} values NaN/inf)" if bad else None
 
 
 def side_by_side(images: dict[str, np.ndarray]) -> np.ndarray:
@@ -72,20 +84,25 @@ def run_rollout(env, policy, task, seed: int, max_steps: int, record: bool = Fal
     """Reset `env` with `seed`, step `policy` until the task succeeds or `max_steps` steps ran.
 
     Stops at the first step where `env.success()` holds (LeRobot's `terminated`); success is
-    the strict end-state check at that point. A non-finite action (a diverged policy) ends the
-    rollout as a failure with `aborted=True` instead of failing the whole eval.
+    the strict end-state check at that point. A non-finite action (a diverged policy), or a
+    policy raising `PolicyDiverged`, ends the rollout as a failure with `aborted=True` and the
+    reason in `abort_reason`, instead of failing the whole eval (the eval then reports it).
     """
     start = time.perf_counter()
     obs = env.reset(seed)
     policy.reset(env, task, seed)
     frames = [side_by_side(obs["images"])] if record else None
     wants_frame = getattr(policy, "wants_frame", None)  # render only the frames the policy uses
-    success = aborted = False
+    success = False
+    reason = None
     steps = 0
     while steps < max_steps:
-        action = np.asarray(policy.act(obs), dtype=np.float32)
-        if not np.all(np.isfinite(action)):
-            aborted = True
+        try:
+            action = np.asarray(policy.act(obs), dtype=np.float32)
+            reason = non_finite_reason(action)
+        except PolicyDiverged as err:
+            reason = str(err)
+        if reason:
             break
         obs = env.step(action, render=record or wants_frame is None or wants_frame(steps + 1))
         steps += 1
@@ -99,6 +116,7 @@ def run_rollout(env, policy, task, seed: int, max_steps: int, record: bool = Fal
         steps=steps,
         time_s=time.perf_counter() - start,
         frames=np.stack(frames) if record else None,
-        aborted=aborted,
+        aborted=reason is not None,
         outcome=env.task.outcome(),
+        abort_reason=f"step {steps}: {reason}" if reason else "",
     )

@@ -39,6 +39,7 @@ class RolloutRecord:
     video: str = ""  # path relative to the eval dir, "" when not recorded
     aborted: bool = False  # stopped early on a non-finite policy action (counted as a failure)
     outcome: str = ""  # JSON of the task's `outcome()` ("" for tasks without one, and old evals)
+    abort_reason: str = ""  # why an aborted rollout stopped, e.g. "step 3: non-finite action (...)"
 
 
 def parse_outcome(row: dict) -> dict:
@@ -59,8 +60,11 @@ SCHEMA = pa.schema(
         ("video", pa.string()),
         ("aborted", pa.bool_()),
         ("outcome", pa.string()),
+        ("abort_reason", pa.string()),
     ]
 )
+# Columns added after evals were made: older tables and parts read without them (as "").
+_OPTIONAL_COLUMNS = {"abort_reason"}
 
 
 def _part_name(task: str, episode_ix: int) -> str:
@@ -103,7 +107,12 @@ def read_parts(out_dir: str | Path) -> list[RolloutRecord]:
             raise UserError(
                 f"{f}: unreadable rollout part ({err}); delete it to re-run that rollout"
             ) from err
-        records.extend(RolloutRecord(**(row | {"outcome": row["outcome"] or ""})) for row in rows)
+        records.extend(
+            RolloutRecord(
+                **(row | {"outcome": row["outcome"] or "", "abort_reason": row["abort_reason"] or ""})
+            )
+            for row in rows
+        )
     return records
 
 
@@ -128,7 +137,7 @@ def read_rollouts(out_dir: str | Path) -> pa.Table:
     if not path.is_file():
         raise UserError(f"{path}: no rollouts table (run `pvi-pipeline eval --out {out_dir}` first)")
     table = pq.read_table(path)
-    missing = set(SCHEMA.names) - set(table.column_names)
+    missing = set(SCHEMA.names) - _OPTIONAL_COLUMNS - set(table.column_names)
     if missing:
         raise UserError(f"{path}: missing columns {sorted(missing)}")
     return table

@@ -75,3 +75,14 @@ def describe_run(run_dir: str | Path) -> RunInfo:
         demo_seeds=seeds,
         datasets=roots,
     )
+
+
+def sim_task_names(training_tasks: list[str]) -> list[str]:
+    """The sim tasks a run trained on, in its order: each recorded task string is a registry name
+    or a task's instruction (as `runner._is_training_task` reads them); others are left out."""
+    from pvi_pipeline.sim import get_task, list_tasks
+
+    by_text = {}
+    for name in list_tasks():
+        by_text[name] = by_text[get_task(name).instruction] = name
+    return list(dict.fromkeys(by_text[t] for t in training_tasks if t in by_text))

@@ -66,11 +66,14 @@ def resolve(cfg: EvalConfig) -> dict:
 
             meta = _served_metadata(cfg)
             info, checkpoint = run_info(meta), meta.get("checkpoint")
+            run_dir = _local_served_run(cfg, meta)
         else:
             from pvi_pipeline.training.checkpoint import require_checkpoint
 
             info, checkpoint = describe_run(cfg.run), require_checkpoint(Path(cfg.run)).identity()
-        facts.update(method=info.method, training_tasks=info.training_tasks, run=str(Path(cfg.run).resolve()))
+            run_dir = str(Path(cfg.run).resolve())
+        # run: the folder the report reads (parameters, loss); None for a served run known by name only
+        facts.update(method=info.method, training_tasks=info.training_tasks, run=run_dir)
         facts["checkpoint"] = checkpoint  # the weights every rollout of this folder comes from
         image_size = image_size or info.image_size
         demo_seeds = info.demo_seeds
@@ -83,16 +86,40 @@ def resolve(cfg: EvalConfig) -> dict:
 
 
 def _served_metadata(cfg: EvalConfig) -> dict:
-    """The metadata a policy server reports, after checking that it serves `cfg.run`."""
+    """The metadata a policy server reports, after checking that it serves `cfg.run` (a run's name,
+    or a local run folder of that name) at the frame size the eval renders."""
     from pvi_pipeline.serve.client import fetch_metadata
 
     meta = fetch_metadata(cfg.server)
-    if Path(meta["run_dir"]) != Path(cfg.run).resolve():
+    if Path(cfg.run).name != meta["run"]:
         raise UserError(
-            f"--server {cfg.server} serves run {meta['run_dir']}, not --run {cfg.run}; "
+            f"--server {cfg.server} serves run {meta['run']}, not --run {cfg.run}; "
             f"leave out --run to evaluate the served run"
         )
+    served_size = meta.get("image_size")
+    if cfg.image_size and served_size and list(cfg.image_size) != list(served_size):
+        raise UserError(
+            f"--image-size {cfg.image_size[0]}x{cfg.image_size[1]}: the server at {cfg.server} takes "
+            f"{served_size[0]}x{served_size[1]} frames (the run's training size); leave out --image-size"
+        )
     return meta
+
+
+def _local_served_run(cfg: EvalConfig, meta: dict) -> str | None:
+    """The local folder of the served run when --run names one (it must hold the served weights,
+    so the report's parameters and loss curves are the served model's); None for a name only."""
+    from pvi_pipeline.training.checkpoint import require_checkpoint
+
+    local = Path(cfg.run)
+    if not (local / "config.json").is_file():
+        return None
+    here = require_checkpoint(local).identity()
+    if here != meta.get("checkpoint"):
+        raise UserError(
+            f"--run {cfg.run} holds weights {here}, but --server {cfg.server} serves {meta.get('checkpoint')} "
+            f"of run {meta['run']}; give the folder of the served weights, or leave out --run"
+        )
+    return str(local.resolve())
 
 
 def _is_training_task(spec, training_tasks: list[str] | None) -> bool:
@@ -141,7 +168,13 @@ def make_policy(cfg: EvalConfig, facts: dict):
     if cfg.server:
         from pvi_pipeline.serve.client import RemotePolicy
 
-        policy = RemotePolicy(cfg.server, action_steps=cfg.action_steps, sample_steps=cfg.sample_steps)
+        policy = RemotePolicy(
+            cfg.server,
+            action_steps=cfg.action_steps,
+            sample_steps=cfg.sample_steps,
+            # Always sent: the server executes chunks as this eval's config says, whatever its defaults.
+            temporal_ensemble="off" if cfg.temporal_ensemble is None else cfg.temporal_ensemble,
+        )
         _check_weights(cfg, facts, policy.metadata.get("checkpoint"))
         return policy
     if cfg.policy == "run":
@@ -210,6 +243,7 @@ def execute_unit(cfg_json: str, facts_json: str, unit: RolloutUnit) -> rollouts_
         video=video,
         aborted=result.aborted,
         outcome=json.dumps(result.outcome, sort_keys=True) if result.outcome else "",
+        abort_reason=result.abort_reason,
     )
     rollouts_io.write_part(cfg.out, record)
     return record

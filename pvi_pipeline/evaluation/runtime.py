@@ -164,6 +164,10 @@ def check_identity(recorded: dict, loaded, name: str, recorded_in: str) -> None:
         )
 
 
+# `RunPolicy.session(ensemble=SAME)`: keep the base policy's setting (None means "off").
+SAME = object()
+
+
 class RunPolicy:
     """A trained run as an `EvalPolicy` (see `policies.py`)."""
 
@@ -234,10 +238,13 @@ class RunPolicy:
         policy.checkpoint = run.checkpoint.identity()  # {"step", "weights_sha256"}
         return policy
 
-    def session(self, *, action_steps: int | None = None, sample_steps: int | None = None) -> RunPolicy:
+    def session(
+        self, *, action_steps: int | None = None, sample_steps: int | None = None, ensemble=SAME
+    ) -> RunPolicy:
         """A fresh policy sharing this one's loaded model, encoders, VLM and stats, with its own
         history, action queue, sampler generator and `plan_s` (call `reset` before `act`).
-        `pvi-pipeline serve` keeps one per client; the shared modules are only read."""
+        `pvi-pipeline serve` keeps one per client; the shared modules are only read.
+        ensemble: a weight decay m, or None (chunks as predicted); SAME keeps this policy's."""
         other = type(self)(
             self.policy,
             self.stats,
@@ -246,7 +253,7 @@ class RunPolicy:
             self.vlm,
             action_steps=action_steps or self.action_steps,
             sample_steps=sample_steps or self.sample_steps,
-            ensemble=self.ensemble,
+            ensemble=self.ensemble if ensemble is SAME else ensemble,
             name=self.name,
             device=str(self.device),
         )
@@ -283,6 +290,13 @@ class RunPolicy:
             if t in self._windows[p]:
                 return True
         return False
+
+    def plans_at(self, t: int) -> bool:
+        """Whether `act` at step t samples a new chunk (every `action_steps` steps; without
+        ensembling, when the queue of the last chunk is used up)."""
+        if self.ensemble is not None:
+            return t % self.action_steps == 0
+        return not self.queue
 
     def act(self, obs: dict) -> np.ndarray:
         t = self.history.append(obs["images"])
@@ -334,7 +348,8 @@ class RunPolicy:
         (full: the whole chunk [H, A]).
 
         Sets `last_timing`: wall seconds of the aux encoders, the VLM and the action head
-        (state normalization, K Euler steps, unnormalize) and their total "plan_s"."""
+        (state normalization, K Euler steps, unnormalize) and their total "plan_s"; and
+        `last_chunk`: the first `action_steps` actions as predicted (before any ensembling)."""
         from pvi_pipeline.data.stats import unnormalize
 
         start, timing = time.perf_counter(), {}
@@ -347,4 +362,5 @@ class RunPolicy:
         timing["plan_s"] = end - start
         self.last_timing = timing
         self.plan_s.append(end - start)
+        self.last_chunk = np.asarray(actions[: self.action_steps], dtype=np.float32)
         return np.asarray(actions if full else actions[: self.action_steps], dtype=np.float32)

@@ -2,7 +2,8 @@
 
 Defaults follow the paper and GR00T N1.5's fine-tune recipe, each with its source:
 - lr 1e-4, batch 32: PVI paper, "Implementation details" ("we follow the GR00T recommended
-  fine-tuning schedules, using learning rate 1e-4 and batch size 32"); 20k steps for standard tasks.
+  fine-tuning schedules, using learning rate 1e-4 and batch size 32"); the paper trains 20k steps
+  for standard tasks; the default here is 2000 steps, a length a CPU run can afford.
 - AdamW betas (0.95, 0.999), cosine schedule, bf16: GR00T N1.5 `scripts/gr00t_finetune.py` ->
   HF `TrainingArguments` (../shared/reference/lerobot_format.md §6.2).
 - weight_decay 1e-5, warmup_ratio 0.05, save every 1000 steps, seed 42: the same script's defaults
@@ -22,6 +23,9 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from pvi_pipeline.errors import UserError
 
 RUN_SCHEMA_VERSION = 1
+# The largest global batch `train` accepts (also never more than the committed samples): a
+# bound well above any recipe (paper: 32) that stops a typo from exhausting memory.
+MAX_BATCH_SIZE = 4096
 
 Method = Literal["base", "none", "pvi", "concat", "controlnet", "referencenet", "controlvla"]
 # Methods that consume auxiliary encoder tokens (the rest must not be given --aux).
@@ -64,7 +68,7 @@ class TrainConfig(_Strict):
         default_factory=list,
         description="Cached encoder(s) fed to the injection method; empty = all in the cache.",
     )
-    steps: int = Field(20_000, ge=1, description="Optimizer steps (paper: 20k for standard tasks).")
+    steps: int = Field(2000, ge=1, description="Optimizer steps (paper: 20000 for standard tasks).")
     batch_size: int = Field(32, ge=1, description="Global batch size, split evenly over data-parallel ranks.")
     lr: float = Field(1e-4, gt=0, description="Peak learning rate (after linear warmup, then cosine to 0).")
     weight_decay: float = Field(1e-5, ge=0, description="AdamW weight decay (GR00T fine-tune default).")
@@ -186,6 +190,11 @@ class TrainConfig(_Strict):
 class CacheRef(_Strict):
     path: str
     fingerprint: str
+    # The committed sample set trained on: a cache still being extracted grows, and a resume on
+    # a grown set would silently train on other data (None: a record from before this was kept).
+    samples: int | None = None
+    units: int | None = None
+    sample_set: str | None = None  # sha256 over the sorted (unit, samples) of the committed units
 
 
 class BaseRef(_Strict):

@@ -7,3 +7,6 @@
 
 The protocol is documented in docs/user_guide.md ("Serving a policy").
 """
+
+# The token pvi-pipeline clients send when none is given, and `serve --token`'s default.
+TOKEN_ENV = "PVI_SERVE_TOKEN"

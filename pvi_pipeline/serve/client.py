@@ -11,37 +11,67 @@
             robot.command(reply["action"])                      # float32 [14]
 
 `RemotePolicy` is that loop as an eval policy: `pvi-pipeline eval --server URL` runs the MuJoCo
-rollouts here and the run on the server, with the same actions as an in-process eval.
+rollouts here and the run on the server, with the same actions as an in-process eval (it asks
+for the same chunk execution, temporal ensembling included, in each reset).
+
+A server started with a token needs it on connect: `token=`, or $PVI_SERVE_TOKEN.
 """
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
 
 from pvi_pipeline.errors import UserError
+from pvi_pipeline.serve import TOKEN_ENV
 from pvi_pipeline.serve.wire import MAX_MESSAGE_BYTES, PROTOCOL_VERSION, pack, unpack
 
 DEFAULT_TIMEOUT_S = 120.0  # a first plan on a GPU can take tens of seconds (kernel selection)
 
 
 class ServerError(UserError):
-    """The server refused a request (an error reply); the connection is still usable."""
+    """The server refused a request (an error reply); the connection is still usable.
+    `code`: the reply's error code ("bad_request", "non_finite_action", "internal")."""
+
+    def __init__(self, message: str, code: str = "bad_request"):
+        super().__init__(message)
+        self.code = code
 
 
 class PolicyClient:
     """One session on a policy server. `metadata` is the server's greeting (see `run_metadata`)."""
 
-    def __init__(self, url: str, *, timeout_s: float = DEFAULT_TIMEOUT_S, open_timeout_s: float = 10.0):
-        from websockets.exceptions import InvalidURI, WebSocketException
+    def __init__(
+        self,
+        url: str,
+        *,
+        timeout_s: float = DEFAULT_TIMEOUT_S,
+        open_timeout_s: float = 10.0,
+        token: str | None = None,
+    ):
+        from websockets.exceptions import InvalidStatus, InvalidURI, WebSocketException
         from websockets.sync.client import connect
 
         self.url, self.timeout_s = url, float(timeout_s)
+        token = token or os.environ.get(TOKEN_ENV)
+        headers = {"Authorization": f"Bearer {token}"} if token else None
         try:
-            self._ws = connect(url, open_timeout=open_timeout_s, compression=None, max_size=MAX_MESSAGE_BYTES)
+            self._ws = connect(
+                url,
+                open_timeout=open_timeout_s,
+                compression=None,
+                max_size=MAX_MESSAGE_BYTES,
+                additional_headers=headers,
+            )
         except InvalidURI:
             raise UserError(f"--server {url!r}: not a websocket URL; expected ws://HOST:PORT") from None
+        except InvalidStatus as err:  # the server's refusal (origin, token) says what to do
+            body = err.response.body.decode(errors="replace").strip()
+            raise UserError(
+                f"policy server {url} refused the connection (HTTP {err.response.status_code}: {body})"
+            ) from None
         except (OSError, TimeoutError, WebSocketException) as err:
             raise UserError(
                 f"cannot connect to the policy server at {url} ({type(err).__name__}: {err}); "
@@ -70,7 +100,10 @@ class PolicyClient:
             ) from None
         reply = unpack(frame)
         if reply["type"] == "error":
-            raise ServerError(f"policy server {self.url} refused the {what}: {reply.get('message')}")
+            raise ServerError(
+                f"policy server {self.url} refused the {what}: {reply.get('message')}",
+                code=str(reply.get("code") or "bad_request"),
+            )
         return reply
 
     def request(self, message: dict) -> dict:
@@ -84,16 +117,20 @@ class PolicyClient:
         return self._receive(f"{message.get('type')} request")
 
     def reset(self, *, seed: int, instruction: str | None = None, task: str | None = None, **options) -> dict:
-        """Start an episode. options: fps, action_steps, sample_steps (default: the server's).
-        The reply: {"type": "reset", "action_steps", "sample_steps", "wants_frame"}."""
+        """Start an episode. options: fps, action_steps, sample_steps, temporal_ensemble (a weight
+        decay m or "off"), each defaulting to the server's.
+        The reply: {"type": "reset", "action_steps", "sample_steps", "temporal_ensemble", "wants_frame"}."""
         fields = {"seed": int(seed), "instruction": instruction, "task": task, **options}
         return self.request({"type": "reset", **{k: v for k, v in fields.items() if v is not None}})
 
     def act(self, obs: dict) -> dict:
         """The next step. obs: state float32 [S], images {view: uint8 [H, W, 3]} (needed when the
         last reply said wants_frame), environment_state float32 [E] for low-dim runs.
-        The reply: action float32 [A], t, planned, chunk [action_steps, A] (planning steps only),
-        wants_frame (for the next step), timing (server seconds: decode, encoders, VLM, head)."""
+        The reply: action float32 [A], t, planned, chunk [action_steps, A] (planning steps only:
+        the new chunk as predicted; with temporal ensembling the executed actions average it with
+        the older chunks), wants_frame (for the next step), timing (server seconds: decode,
+        encoders, VLM, head). A non-finite action is never sent: ServerError with code
+        "non_finite_action", and the episode needs a reset."""
         return self.request({"type": "act", "obs": obs})
 
     def close(self) -> None:
@@ -106,9 +143,9 @@ class PolicyClient:
         self.close()
 
 
-def fetch_metadata(url: str, *, timeout_s: float = 30.0) -> dict:
+def fetch_metadata(url: str, *, timeout_s: float = 30.0, token: str | None = None) -> dict:
     """The server's metadata (run, views, action_steps, ...) from a short connection."""
-    with PolicyClient(url, timeout_s=timeout_s) as client:
+    with PolicyClient(url, timeout_s=timeout_s, token=token) as client:
         return client.metadata
 
 
@@ -128,7 +165,9 @@ def run_info(metadata: dict):
 class RemotePolicy:
     """A served run as an `EvalPolicy`: every env step goes to the server, frames only when wanted.
 
-    action_steps / sample_steps: sent with each reset (None: the server's defaults).
+    action_steps / sample_steps / temporal_ensemble (a weight decay m, or "off"): sent with each
+    reset (None: the server's defaults). A step the server refuses as non-finite raises
+    `PolicyDiverged`: `run_rollout` aborts that rollout, as for an in-process NaN action.
     record_timing: keep (round trip s, the server's timing dict, planned) of every step in `timings`.
     """
 
@@ -140,14 +179,17 @@ class RemotePolicy:
         *,
         action_steps: int | None = None,
         sample_steps: int | None = None,
+        temporal_ensemble: float | str | None = None,
         timeout_s: float = DEFAULT_TIMEOUT_S,
         record_timing: bool = False,
+        token: str | None = None,
     ):
-        self.client = PolicyClient(url, timeout_s=timeout_s)
+        self.client = PolicyClient(url, timeout_s=timeout_s, token=token)
         self.metadata = self.client.metadata
         self.name = self.metadata["run"]
         self.env_state_dim = int(self.metadata["env_state_dim"])
         self.action_steps, self.sample_steps = action_steps, sample_steps
+        self.temporal_ensemble = temporal_ensemble
         self.timings: list[tuple[float, dict, bool]] | None = [] if record_timing else None
 
     def reset(self, env, task, seed: int) -> None:
@@ -158,6 +200,7 @@ class RemotePolicy:
             fps=float(env.fps),
             action_steps=self.action_steps,
             sample_steps=self.sample_steps,
+            temporal_ensemble=self.temporal_ensemble,
         )
         self._next_t, self._wants = 0, bool(reply["wants_frame"])
 
@@ -173,8 +216,15 @@ class RemotePolicy:
             msg["environment_state"] = np.asarray(obs["environment_state"], dtype=np.float32)
         if obs.get("instruction") and obs["instruction"] != self._instruction:
             msg["instruction"] = obs["instruction"]
+        from pvi_pipeline.evaluation.rollout import PolicyDiverged
+
         start = time.perf_counter()
-        reply = self.client.act(msg)
+        try:
+            reply = self.client.act(msg)
+        except ServerError as err:
+            if err.code != "non_finite_action":
+                raise
+            raise PolicyDiverged(f"the server sent no action ({err})") from None
         if self.timings is not None:
             self.timings.append((time.perf_counter() - start, reply["timing"], bool(reply["planned"])))
         self._next_t, self._wants = int(reply["t"]) + 1, bool(reply["wants_frame"])

@@ -9,14 +9,21 @@ checked against the run's records, as eval checks them). Each websocket connecti
 its own thread and gets a `Session`; planning takes the model lock, so sessions never run the
 shared modules at the same time and each session's actions are those it would get alone.
 See `docs/user_guide.md` ("Serving a policy") for the protocol.
+
+Who may connect: a request with an Origin header (a browser page: any web page open on the
+machine could otherwise drive the robot) is refused unless its origin is in `allowed_origins`;
+robot clients send no Origin. With a `token`, every connection must send it as
+"Authorization: Bearer <token>" (`PolicyClient(token=...)` or $PVI_SERVE_TOKEN).
 """
 
 from __future__ import annotations
 
+import hmac
 import json
 import logging
 import threading
 import time
+from http import HTTPStatus
 from pathlib import Path
 
 from pvi_pipeline.errors import UserError
@@ -50,7 +57,7 @@ def run_metadata(run_dir: str | Path, policy) -> dict:
     views: the cameras the run was trained on (the sim's, when its datasets are not on disk);
     image_size: [H, W] of the training frames, or None; fps: the training datasets' rate,
     the default control rate of a reset; demo_seeds: the seeds of the training demos (eval keeps
-    its rollout seeds apart from them)."""
+    its rollout seeds apart from them). The run is named, never located: its folder stays private."""
     from pvi_pipeline.cache import CacheStore
     from pvi_pipeline.evaluation.run_info import describe_run, read_run_record
     from pvi_pipeline.schemas.keys import VIEWS
@@ -65,7 +72,6 @@ def run_metadata(run_dir: str | Path, policy) -> dict:
         "type": "metadata",
         "protocol": PROTOCOL_VERSION,
         "run": policy.name,
-        "run_dir": str(Path(run_dir).resolve()),
         "checkpoint": policy.checkpoint,  # {"step", "weights_sha256"}: eval records it
         "method": info.method,
         "training_tasks": info.training_tasks,
@@ -79,6 +85,7 @@ def run_metadata(run_dir: str | Path, policy) -> dict:
         "action_horizon": int(policy.window.action_horizon),
         "action_steps": int(policy.action_steps),
         "sample_steps": int(policy.sample_steps),
+        "temporal_ensemble": "off" if policy.ensemble is None else float(policy.ensemble),
         "encoders": [enc.name for enc in policy.encoders],
         "vlm": policy.vlm is not None,
         "device": str(policy.device),
@@ -96,10 +103,13 @@ class PolicyServer:
         host: str = "127.0.0.1",
         port: int = 0,
         session_timeout_s: float = DEFAULT_SESSION_TIMEOUT_S,
+        token: str | None = None,
+        allowed_origins: list[str] | tuple[str, ...] = (),
     ):
         from websockets.sync.server import serve
 
         self.policy, self.session_timeout_s = policy, float(session_timeout_s)
+        self.token, self.allowed_origins = token or None, set(allowed_origins)
         self.metadata = {**metadata, "session_timeout_s": self.session_timeout_s}
         self.model_lock = threading.Lock()
         self.sessions_opened = 0
@@ -107,7 +117,14 @@ class PolicyServer:
         self._thread: threading.Thread | None = None
         try:
             # No permessage-deflate: camera frames barely compress and deflate costs milliseconds.
-            self._server = serve(self._handle, host, port, compression=None, max_size=MAX_MESSAGE_BYTES)
+            self._server = serve(
+                self._handle,
+                host,
+                port,
+                compression=None,
+                max_size=MAX_MESSAGE_BYTES,
+                process_request=self._admit,
+            )
         except OSError as err:
             raise UserError(f"serve: cannot listen on {host}:{port} ({err}); pick another --port") from None
         bound_host, bound_port = self._server.socket.getsockname()[:2]
@@ -121,19 +138,18 @@ class PolicyServer:
         *,
         action_steps: int,
         sample_steps: int = 4,
+        ensemble: float | None = None,
         device: str = "cpu",
-        host: str = "127.0.0.1",
-        port: int = 0,
-        session_timeout_s: float = DEFAULT_SESSION_TIMEOUT_S,
+        **server_options,
     ) -> PolicyServer:
+        """ensemble: the sessions' default temporal ensembling (None: chunks as predicted);
+        server_options: host, port, session_timeout_s, token, allowed_origins."""
         from pvi_pipeline.evaluation.runtime import RunPolicy
 
         policy = RunPolicy.from_run(
-            run_dir, action_steps=action_steps, sample_steps=sample_steps, device=device
+            run_dir, action_steps=action_steps, sample_steps=sample_steps, ensemble=ensemble, device=device
         )
-        return cls(
-            policy, run_metadata(run_dir, policy), host=host, port=port, session_timeout_s=session_timeout_s
-        )
+        return cls(policy, run_metadata(run_dir, policy), **server_options)
 
     def serve_forever(self) -> None:
         self._server.serve_forever()
@@ -157,6 +173,28 @@ class PolicyServer:
         self.shutdown()
 
     # --- one connection ------------------------------------------------------------------------
+
+    def _admit(self, connection, request):
+        """None to go on with the handshake, or the HTTP refusal of a browser origin that is not
+        allowed (403) or of a missing / wrong token (401)."""
+        origin = request.headers.get("Origin")
+        if origin is not None and origin not in self.allowed_origins:
+            log.warning("refused a connection from origin %s", origin)
+            return connection.respond(
+                HTTPStatus.FORBIDDEN,
+                f"origin {origin} is not allowed (browser pages may not drive this policy); "
+                f"start the server with --allow-origin {origin} to allow it\n",
+            )
+        if self.token is not None:
+            sent = request.headers.get("Authorization") or ""
+            if not hmac.compare_digest(sent.encode(), f"Bearer {self.token}".encode()):
+                log.warning("refused a connection without the token")
+                return connection.respond(
+                    HTTPStatus.UNAUTHORIZED,
+                    "missing or wrong token: send the header 'Authorization: Bearer <token>' "
+                    "(set $PVI_SERVE_TOKEN for pvi-pipeline clients)\n",
+                )
+        return None
 
     def _handle(self, ws) -> None:
         from websockets.exceptions import ConnectionClosed
@@ -197,8 +235,9 @@ class PolicyServer:
             if kind == "metadata":
                 return self.metadata
             raise WireError(f"message type {kind!r}: expected one of act, reset, metadata")
-        except UserError as err:
-            return {"type": "error", "message": str(err)}
+        except UserError as err:  # RequestError and its kinds carry a code
+            return {"type": "error", "code": getattr(err, "code", "bad_request"), "message": str(err)}
         except Exception as err:  # a bug or a failing model: report it, keep serving
             log.exception("request failed")
-            return {"type": "error", "message": f"internal error ({type(err).__name__}: {err}); send a reset"}
+            message = f"internal error ({type(err).__name__}: {err}); send a reset"
+            return {"type": "error", "code": "internal", "message": message}

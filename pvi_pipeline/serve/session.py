@@ -3,7 +3,9 @@
 A session holds what `RunPolicy` holds for one rollout (frame history, action queue, sampler
 generator seeded by the reset seed) on top of the model the server loaded once. Requests are
 checked completely before anything changes, so a malformed one gets an error reply and leaves
-the episode exactly where it was.
+the episode exactly where it was. Inputs must be finite and frames of the run's size; an action
+that comes out non-finite (a diverged model, or a state far outside training) is never sent: the
+reply is an error with code "non_finite_action", and the episode needs a reset.
 """
 
 from __future__ import annotations
@@ -17,11 +19,30 @@ import numpy as np
 from pvi_pipeline.errors import UserError
 
 OBS_KEYS = ("state", "images", "environment_state", "instruction")
-RESET_KEYS = ("type", "seed", "task", "instruction", "fps", "action_steps", "sample_steps")
+RESET_KEYS = (
+    "type",
+    "seed",
+    "task",
+    "instruction",
+    "fps",
+    "action_steps",
+    "sample_steps",
+    "temporal_ensemble",
+)
+# Control rates a reset may ask for (Hz): the runtime stamps step t at t / fps.
+FPS_RANGE = (1.0, 1000.0)
 
 
 class RequestError(UserError):
-    """A request the server refuses (its reply is {"type": "error", "message": ...})."""
+    """A request the server refuses (its reply is {"type": "error", "code", "message"})."""
+
+    code = "bad_request"
+
+
+class NonFiniteAction(RequestError):
+    """The policy's action for this step is NaN or infinite; it is not sent."""
+
+    code = "non_finite_action"
 
 
 def _describe(value) -> str:
@@ -34,7 +55,36 @@ def _vector(obs: dict, key: str, dim: int) -> np.ndarray:
     value = obs.get(key)
     if not (isinstance(value, np.ndarray) and value.dtype == np.float32 and value.shape == (dim,)):
         raise RequestError(f"obs.{key}: expected a float32 array of shape [{dim}], got {_describe(value)}")
+    bad = np.flatnonzero(~np.isfinite(value))
+    if bad.size:
+        raise RequestError(
+            f"obs.{key}: non-finite values (NaN/inf) at indices {bad[:8].tolist()}; send finite float32 values"
+        )
     return value
+
+
+def _fps(msg: dict, default: float) -> float:
+    fps = msg.get("fps", default)
+    lo, hi = FPS_RANGE
+    if isinstance(fps, bool) or not isinstance(fps, int | float) or not lo <= fps <= hi:
+        raise RequestError(
+            f"reset.fps: expected the control rate in Hz, a number in [{lo:g}, {hi:g}], got {fps!r}"
+        )
+    return float(fps)
+
+
+def _ensemble(msg: dict, default: float | None) -> float | None:
+    """reset.temporal_ensemble: a weight decay m >= 0 (ACT: 0.01), or "off"; absent: the server's."""
+    if "temporal_ensemble" not in msg:
+        return default
+    value = msg["temporal_ensemble"]
+    if value == "off":
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not 0 <= value < float("inf"):
+        raise RequestError(
+            f'reset.temporal_ensemble: expected a weight decay m >= 0 (ACT: 0.01) or "off", got {value!r}'
+        )
+    return float(value)
 
 
 def _int_field(msg: dict, key: str, low: int, required: bool = False) -> int | None:
@@ -66,9 +116,8 @@ class Session:
         seed = _int_field(msg, "seed", 0, required=True)
         action_steps = _int_field(msg, "action_steps", 1)
         sample_steps = _int_field(msg, "sample_steps", 1)
-        fps = msg.get("fps", self.metadata["fps"])
-        if isinstance(fps, bool) or not isinstance(fps, int | float) or not fps > 0:
-            raise RequestError(f"reset.fps: expected a positive number (the control rate), got {fps!r}")
+        fps = _fps(msg, self.metadata["fps"])
+        ensemble = _ensemble(msg, self.base.ensemble)
         instruction = msg.get("instruction")
         if instruction is None and msg.get("task") is not None:
             from pvi_pipeline.sim import get_task
@@ -83,7 +132,7 @@ class Session:
             raise RequestError(
                 f"reset.action_steps {action_steps}: must be between 1 and the horizon {horizon}"
             )
-        policy = self.base.session(action_steps=action_steps, sample_steps=sample_steps)
+        policy = self.base.session(action_steps=action_steps, sample_steps=sample_steps, ensemble=ensemble)
         # The runtime reads only env.fps (its timestamps) and seeds its sampler with the seed.
         policy.reset(SimpleNamespace(fps=float(fps)), None, seed)
         self.policy, self.instruction, self.frame_shape, self.broken = policy, instruction, None, None
@@ -91,6 +140,7 @@ class Session:
             "type": "reset",
             "action_steps": policy.action_steps,
             "sample_steps": policy.sample_steps,
+            "temporal_ensemble": "off" if policy.ensemble is None else policy.ensemble,
             "wants_frame": policy.wants_frame(0),
         }
 
@@ -132,7 +182,7 @@ class Session:
     def _check_images(self, images) -> dict:
         if images is None or (isinstance(images, dict) and not images):
             return {}
-        views = self.metadata["views"]
+        views, size = self.metadata["views"], self.metadata.get("image_size")
         if not isinstance(images, dict):
             raise RequestError(f"obs.images: expected a map of camera name -> image, got {_describe(images)}")
         if set(images) != set(views):
@@ -148,6 +198,13 @@ class Session:
                 raise RequestError(
                     f"obs.images.{view}: expected a uint8 array [H, W, 3], got {_describe(img)}"
                 )
+            if size and list(img.shape[:2]) != list(size):
+                raise RequestError(
+                    f"obs.images.{view}: a {img.shape[0]}x{img.shape[1]} frame; this run takes "
+                    f"{size[0]}x{size[1]} frames (its training size), uint8 [{size[0]}, {size[1]}, 3]"
+                )
+            if min(img.shape[:2]) < 1:
+                raise RequestError(f"obs.images.{view}: an empty {img.shape[0]}x{img.shape[1]} frame")
             shape = self.frame_shape or img.shape
             if img.shape != shape:
                 raise RequestError(
@@ -175,7 +232,8 @@ class Session:
             self.frame_shape = frame_shape  # a refused step changes nothing
             raise
         policy = self.policy
-        planning = not policy.queue
+        t = len(policy.history.timestamps)
+        planning = policy.plans_at(t)
         decoded_at = time.perf_counter()
         try:
             # Planning runs the shared model: one session at a time. A queued action needs no lock.
@@ -184,13 +242,23 @@ class Session:
         except Exception as err:
             self.broken = f"{type(err).__name__}: {err}"
             raise
-        t = len(policy.history.timestamps) - 1
+        self._check_action(action, t)
         timing = {"decode_s": decoded_at - received_at, "encoders_s": 0.0, "vlm_s": 0.0, "action_head_s": 0.0}
         reply = {"type": "action", "t": t, "action": action, "planned": planning}
         if planning:
             timing.update({k: policy.last_timing[k] for k in ("encoders_s", "vlm_s", "action_head_s")})
-            reply["chunk"] = np.stack([action, *policy.queue])  # [action_steps, A], from step t on
+            reply["chunk"] = policy.last_chunk  # [action_steps, A] as predicted, from step t on
         timing["server_s"] = time.perf_counter() - received_at
         reply["timing"] = timing
         reply["wants_frame"] = policy.wants_frame(t + 1)
         return reply
+
+    def _check_action(self, action: np.ndarray, t: int) -> None:
+        """NonFiniteAction (and a broken episode) for a NaN / inf action: never sent as a reply."""
+        bad = int(np.count_nonzero(~np.isfinite(action)))
+        if bad:
+            self.broken = f"non-finite action at step {t}"
+            raise NonFiniteAction(
+                f"the policy's action at step {t} is non-finite ({bad} of {action.size} values NaN/inf): "
+                "the model diverged or the state is far outside its training range; send a reset"
+            )

@@ -3,7 +3,9 @@
     pvi-pipeline demos --task transfer_cube --episodes 50 --out data/demos --seed 0
     pvi-pipeline demos --task all --episodes 20 --out data/suite --image-size 240x320 --preview
 
-Per task, candidate seeds `seed * 100000 + k` (k = 0, 1, ...) are screened with rendering off;
+Per task, candidate seeds `seed * 100000 + k` (k = 0, 1, ...) are screened with rendering off
+(`--seed` 0..10736 and k < 100000, so every demo seed is below 2**30, where eval's rollout seeds
+start, and two base seeds never share a candidate);
 the expert's actions of each successful one are replayed with rendering on (the sim replays
 bit-exactly) and recorded. Failed seeds are skipped. Several tasks go into **one multi-task
 dataset** (LeRobot stores `task_index` per frame and the instruction text in `meta/tasks.parquet`),
@@ -18,20 +20,26 @@ Written under OUT: the dataset itself (`meta/`, `data/`, `videos/`), `meta/pvi_s
 (episode -> sim task, seed, so eval can avoid training seeds), `demos_config.json` (the resolved
 config), and with `--preview` `preview/` (PNG of every camera's first and middle frame and a
 side-by-side mp4 per task). Re-running the same command continues where it stopped: committed
-episodes are kept, the next seed after the last committed one is tried, nothing is duplicated.
+episodes are kept, the next seed after the last committed one is tried, nothing is duplicated;
+metadata left incomplete by a kill (even one inside the writer's finalize) is rebuilt. A refused
+run (other settings, another writer holding the folder) writes nothing.
 """
 
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import typer
 from pydantic import BaseModel, ConfigDict, Field
 
 from pvi_pipeline.errors import UserError
+from pvi_pipeline.evaluation.seeds import EVAL_SEED_BASE
 
-SEED_STRIDE = 100_000  # candidate seeds of run `seed` are seed * SEED_STRIDE + k
+SEED_STRIDE = 100_000  # candidate seeds of run `seed` are seed * SEED_STRIDE + k, k < SEED_STRIDE
+# The largest --seed whose candidate seeds all stay below eval's rollout seeds (and int32).
+MAX_SEED = EVAL_SEED_BASE // SEED_STRIDE - 1
 CONFIG_FILE = "demos_config.json"
 
 
@@ -43,7 +51,7 @@ class DemosConfig(BaseModel):
     tasks: list[str] = Field(description="sim task names, in dataset order")
     episodes: int = Field(ge=1, description="successful episodes per task")
     out: str = Field(description="dataset folder")
-    seed: int = Field(ge=0, description="base seed; candidate seeds are seed*100000 + k")
+    seed: int = Field(ge=0, description="base seed (0..MAX_SEED); candidate seeds are seed*100000 + k")
     image_size: tuple[int, int] = Field((240, 320), description="camera image (H, W)")
     preview: bool = False
     max_attempts: int = Field(
@@ -77,6 +85,36 @@ def resolve_tasks(values: list[str]) -> list[str]:
     return tasks
 
 
+def _check_seeds(cfg: DemosConfig) -> None:
+    """Candidate seeds seed*SEED_STRIDE + k must stay below EVAL_SEED_BASE and k below the stride
+    (the seeds of existing datasets are unchanged: this only refuses what used to overflow)."""
+    if not 0 <= cfg.seed <= MAX_SEED:
+        raise UserError(
+            f"--seed {cfg.seed} is out of range [0, {MAX_SEED}]: demo seeds are seed*{SEED_STRIDE} + k "
+            f"and must stay below {EVAL_SEED_BASE}, where eval's rollout seeds start"
+        )
+    if cfg.attempts() > SEED_STRIDE:
+        raise UserError(
+            f"{cfg.attempts()} candidate seeds per task (--max-attempts, or 4 x --episodes + 20) is "
+            f"more than {SEED_STRIDE}: the candidate seeds of one --seed are seed*{SEED_STRIDE} + k, "
+            f"k < {SEED_STRIDE}; lower --max-attempts or --episodes"
+        )
+
+
+def _check_out(out: Path) -> None:
+    """--out is a folder this process can write (created if missing), before anything is written."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: is a file, not a folder; give a folder for the dataset")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise UserError(
+            f"--out {out}: cannot create the folder ({err.strerror}); choose another --out"
+        ) from err
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise UserError(f"--out {out}: the folder is not writable; choose another --out")
+
+
 def _check_resume(cfg: DemosConfig) -> None:
     """Refuse to continue a folder made with other tasks, seed or image size."""
     path = Path(cfg.out) / CONFIG_FILE
@@ -96,19 +134,16 @@ def _check_resume(cfg: DemosConfig) -> None:
 
 
 def _finished(cfg: DemosConfig) -> bool:
-    """Every task has its episodes committed and the metadata lists them all (finalized)."""
-    from pvi_pipeline.data.lerobot import DatasetError, open_dataset
-    from pvi_pipeline.data.lerobot_writer import committed_records
+    """Every task has its episodes committed and the metadata is the finalize of all of them
+    (else the writer's reopen and close rebuild it, e.g. after a kill inside finalize)."""
+    from pvi_pipeline.data.lerobot_writer import committed_records, metadata_is_current
 
     records = committed_records(cfg.out)
     if not records or any(
         sum(r["extra"].get("sim_task") == t for r in records) < cfg.episodes for t in cfg.tasks
     ):
         return False
-    try:
-        return len(open_dataset(cfg.out).episodes) == len(records)
-    except (DatasetError, OSError, ValueError):  # not finalized yet: the writer's reopen repairs it
-        return False
+    return metadata_is_current(cfg.out)
 
 
 def env_state_names(cfg: DemosConfig) -> list[str]:
@@ -159,19 +194,20 @@ def run(cfg: DemosConfig) -> Path:
     """Record the demos described by `cfg`; returns the dataset folder. Idempotent on re-run."""
     from tqdm import tqdm
 
+    from pvi_pipeline.atomic import write_json_atomic
     from pvi_pipeline.data.lerobot import LeRobotWriter
     from pvi_pipeline.schemas.keys import VIEWS
     from pvi_pipeline.sim import SimEnv, get_task, make_env, make_expert, rollout_expert
 
     out = Path(cfg.out)
+    _check_seeds(cfg)
     _check_resume(cfg)
     if _finished(cfg):  # needs no writer lock, so a cooperating worker may pass while one holds it
         if cfg.preview:
             write_preview(out)
         return out
     env_names = env_state_names(cfg)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / CONFIG_FILE).write_text(json.dumps(cfg.model_dump(), indent=2))
+    _check_out(out)
 
     with LeRobotWriter(
         out,
@@ -180,6 +216,9 @@ def run(cfg: DemosConfig) -> Path:
         image_size=tuple(cfg.image_size),
         env_state_names=env_names,
     ) as writer:
+        # Only once the writer accepted the folder: a refused run leaves it as it was. Before the
+        # first episode, so every committed episode has its config beside it.
+        write_json_atomic(out / CONFIG_FILE, cfg.model_dump())
         done = {t: [r for r in writer.records if r["extra"].get("sim_task") == t] for t in cfg.tasks}
         bar = tqdm(
             total=cfg.episodes * len(cfg.tasks),
@@ -278,7 +317,9 @@ def command(
     ),
     episodes: int = typer.Option(50, "--episodes", min=1, help="Successful episodes to record per task."),
     out: Path = typer.Option(..., "--out", help="Output LeRobot v3.0 dataset folder (re-run to continue)."),
-    seed: int = typer.Option(0, "--seed", min=0, help="Base seed; episode seeds are seed*100000 + k."),
+    seed: int = typer.Option(
+        0, "--seed", min=0, help=f"Base seed, 0..{MAX_SEED}; episode seeds are seed*{SEED_STRIDE} + k."
+    ),
     image_size: str = typer.Option("240x320", "--image-size", help="Camera image size HxW (even numbers)."),
     preview: bool = typer.Option(
         False, "--preview", help="Also write PNGs and a side-by-side mp4 to OUT/preview/."

@@ -12,93 +12,162 @@ made with other settings is refused unless --overwrite. Layout: docs/cache_forma
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
 import typer
 
-from pvi_pipeline.errors import UserError
+from pvi_pipeline.errors import PartialFailure, UserError, check_device, check_range, options_error
+
+_DATA = "Input and output"
+_MODELS = "Models"
+_SAMPLES = "What each sample holds"
+_COMPUTE = "Compute and workers"
 
 
 def command(
-    dataset: list[Path] = typer.Option(..., "--dataset", help="LeRobot dataset folder (repeat for several)."),
-    out: Path = typer.Option(..., "--out", help="The cache store to write (a .zarr folder)."),
-    encoder: list[str] = typer.Option(
-        ["vjepa2-tiny"],
-        "--encoder",
-        help="Encoder preset (vjepa2-tiny, dinov2-tiny, vjepa2-vitg-384, dinov2-giant) or local HF folder; repeat for several.",
+    dataset: list[Path] = typer.Option(
+        ..., "--dataset", help="LeRobot dataset folder (repeat for several).", rich_help_panel=_DATA
     ),
-    vlm: str = typer.Option(
-        "vlm-tiny",
-        "--vlm",
-        help="VLM preset (vlm-tiny, vlm-groot-n1.5) or folder; 'none' stores no VLM embeddings.",
-    ),
-    frames: int = typer.Option(
-        8, "--frames", help="Frames per window T (sampled at 4 fps, ending at the anchor frame)."
-    ),
-    anchor_stride: int = typer.Option(
-        1, "--anchor-stride", help="One sample every K frames (K-fold smaller cache)."
-    ),
-    pool: int = typer.Option(
-        1, "--pool", help="Average-pool P x P spatial tokens (P^2-fold smaller encoder features)."
-    ),
-    last_tubelet_only: bool = typer.Option(
-        False, "--last-tubelet-only", help="V-JEPA2: keep only the newest tubelet's tokens."
-    ),
-    workers: int = typer.Option(1, "--workers", help="Local worker processes (each loads the models once)."),
-    scheduler: str | None = typer.Option(
-        None, "--scheduler", help="Address of a running Dask scheduler, tcp://HOST:PORT."
+    out: Path = typer.Option(
+        ..., "--out", help="The cache store to write (a .zarr folder).", rich_help_panel=_DATA
     ),
     overwrite: bool = typer.Option(
-        False, "--overwrite", help="Delete a store made with other settings and start again."
+        False,
+        "--overwrite",
+        help="Delete a store made with other settings and start again.",
+        rich_help_panel=_DATA,
     ),
     dry_run: bool = typer.Option(
         False,
         "--dry-run",
         help="Print units, samples, bytes and read bandwidth; write nothing. Sizes follow --device: "
         "the paper presets store bf16 on cuda (add --device cuda to plan a GPU run from a CPU node).",
+        rich_help_panel=_DATA,
+    ),
+    samples_per_s: float = typer.Option(
+        100.0,
+        "--samples-per-s",
+        help="Trainer speed for the dry-run bandwidth estimate.",
+        rich_help_panel=_DATA,
+    ),
+    encoder: list[str] = typer.Option(
+        ["vjepa2-tiny"],
+        "--encoder",
+        help="Encoder preset (vjepa2-tiny, dinov2-tiny, vjepa2-vitg-384, dinov2-giant) or local HF "
+        "folder; repeat for several. The cache names its features vjepa2 / dinov2 (train --aux).",
+        rich_help_panel=_MODELS,
+    ),
+    vlm: str = typer.Option(
+        "vlm-tiny",
+        "--vlm",
+        help="VLM preset (vlm-tiny, vlm-groot-n1.5) or folder; 'none' stores no VLM embeddings.",
+        rich_help_panel=_MODELS,
+    ),
+    checkpoint_dir: Path | None = typer.Option(
+        None,
+        "--checkpoint-dir",
+        help="Folder with real checkpoints (one sub-folder per preset).",
+        rich_help_panel=_MODELS,
+    ),
+    frames: int = typer.Option(
+        8,
+        "--frames",
+        help="Frames per window T (sampled at 4 fps, ending at the anchor frame).",
+        rich_help_panel=_SAMPLES,
+    ),
+    anchor_stride: int = typer.Option(
+        1,
+        "--anchor-stride",
+        help="One sample every K frames (K-fold smaller cache).",
+        rich_help_panel=_SAMPLES,
+    ),
+    pool: int = typer.Option(
+        1,
+        "--pool",
+        help="Average-pool P x P spatial tokens (P^2-fold smaller encoder features).",
+        rich_help_panel=_SAMPLES,
+    ),
+    last_tubelet_only: bool = typer.Option(
+        False,
+        "--last-tubelet-only",
+        help="V-JEPA2: keep only the newest tubelet's tokens.",
+        rich_help_panel=_SAMPLES,
     ),
     compress: bool = typer.Option(
         False,
         "--compress",
-        help="Blosc-zstd level 1 + shuffle on large features (~1.2-1.8x smaller, slower reads).",
+        help="Blosc-zstd level 1 + shuffle on large features (smaller files, slower reads).",
+        rich_help_panel=_SAMPLES,
     ),
-    lease_timeout: float = typer.Option(
-        600.0, "--lease-timeout", help="Seconds after which an unrenewed unit claim is taken over."
+    device: str = typer.Option(
+        "cpu", "--device", help="Device for the encoders (cpu, cuda, cuda:1).", rich_help_panel=_COMPUTE
     ),
-    checkpoint_dir: Path | None = typer.Option(
-        None, "--checkpoint-dir", help="Folder with real checkpoints (one sub-folder per preset)."
+    batch_size: int = typer.Option(
+        16,
+        "--batch-size",
+        help="Windows per encoder forward (at most what the device's free memory holds).",
+        rich_help_panel=_COMPUTE,
     ),
-    device: str = typer.Option("cpu", "--device", help="Device for the encoders (cpu, cuda, cuda:1)."),
-    batch_size: int = typer.Option(16, "--batch-size", help="Windows per encoder forward."),
+    workers: int = typer.Option(
+        1, "--workers", help="Local worker processes (each loads the models once).", rich_help_panel=_COMPUTE
+    ),
     threads: int | None = typer.Option(
         None,
         "--threads",
-        help="Torch threads per worker (default 1: fastest and steadiest measured on a shared 2-core machine; keep workers x threads <= cores).",
+        help="Torch threads per worker (default 1); keep workers x threads <= cores.",
+        rich_help_panel=_COMPUTE,
     ),
-    samples_per_s: float = typer.Option(
-        100.0, "--samples-per-s", help="Trainer speed for the dry-run bandwidth estimate."
+    scheduler: str | None = typer.Option(
+        None,
+        "--scheduler",
+        help="Address of a running Dask scheduler, tcp://HOST:PORT.",
+        rich_help_panel=_COMPUTE,
+    ),
+    lease_timeout: float = typer.Option(
+        600.0,
+        "--lease-timeout",
+        help="Seconds after which an unrenewed unit claim is taken over.",
+        rich_help_panel=_COMPUTE,
     ),
 ) -> None:
     """Extract frozen encoder features of every episode into a Zarr cache (one work unit per episode)."""
+    from pydantic import ValidationError
+
     from pvi_pipeline.cache.extraction import ExtractJob
 
-    job = ExtractJob(
-        datasets=[str(d) for d in dataset],
-        out=str(out),
-        encoders=list(encoder),
-        vlm=None if vlm.lower() == "none" else vlm,
-        frames=frames,
-        anchor_stride=anchor_stride,
-        pool=pool,
-        last_tubelet_only=last_tubelet_only,
-        compress=compress,
-        lease_timeout_s=lease_timeout,
-        checkpoint_dir=str(checkpoint_dir) if checkpoint_dir else None,
-        device=device,
-        batch_size=batch_size,
-        torch_threads=threads,
-    )
+    for flag, value, lo in (
+        ("--frames", frames, 1),
+        ("--anchor-stride", anchor_stride, 1),
+        ("--pool", pool, 1),
+        ("--batch-size", batch_size, 1),
+        ("--workers", workers, 1),
+        ("--threads", threads, 1),
+        ("--lease-timeout", lease_timeout, 0.1),
+        ("--samples-per-s", samples_per_s, 0.01),
+    ):
+        if value is not None:
+            check_range(flag, value, lo)
+    try:
+        job = ExtractJob(
+            datasets=[str(d) for d in dataset],
+            out=str(out),
+            encoders=list(encoder),
+            vlm=None if vlm.lower() == "none" else vlm,
+            frames=frames,
+            anchor_stride=anchor_stride,
+            pool=pool,
+            last_tubelet_only=last_tubelet_only,
+            compress=compress,
+            lease_timeout_s=lease_timeout,
+            checkpoint_dir=str(checkpoint_dir) if checkpoint_dir else None,
+            device=device,
+            batch_size=batch_size,
+            torch_threads=threads,
+        )
+    except ValidationError as err:
+        raise options_error("extract", err) from None
     text, failed = run(
         job,
         workers=workers,
@@ -109,7 +178,10 @@ def command(
     )
     typer.echo(text)
     if failed:
-        raise typer.Exit(1)
+        raise PartialFailure(
+            f"{failed} unit(s) failed (listed above); fix them and re-run the same command: it redoes "
+            "only what is not committed"
+        )
 
 
 def run(
@@ -121,21 +193,30 @@ def run(
     progress: bool = True,
     samples_per_s: float = 100.0,
 ) -> tuple[str, int]:
-    """Plan, create the store, run the units, rebuild the manifest. Returns (summary, failed units)."""
+    """Plan, create the store, run the units, rebuild the manifest. Returns (summary, failed units).
+
+    Every refusal (a bad flag, device, name or --out) comes before the store is touched."""
     from pvi_pipeline.cache import extraction as ex
     from pvi_pipeline.cache.ledger import write_json_atomic
     from pvi_pipeline.cache.status import plan_text
 
-    if workers < 1:
-        raise UserError(f"--workers must be >= 1, got {workers}")
+    check_range("--workers", workers, 1)
+    check_names(job)
+    check_out_folder(Path(job.out))
+    if not dry_run:  # a dry run may plan a GPU run from a CPU node
+        check_device(job.device)
     # A dry run plans from configs alone: it never hashes (possibly multi-GB) weights.
     plan = ex.make_plan(job, identities=False if dry_run else None)
     notes = "".join(f"note: {n}\n" for n in plan.notes)
     if dry_run:
         return notes + plan_text(plan.layout, plan.units, samples_per_s), 0
+    ex.check_batch_size(job, plan, workers if scheduler is None else 1)
+    if not (Path(job.out) / "zarr.json").exists() or overwrite:
+        check_writable(Path(job.out))
     store = ex.prepare_store(job, plan, overwrite=overwrite)
     if not ex.pending_units(store):  # loads no model, decodes nothing
         return notes + already_complete(store), 0
+    check_writable(store.path)
     write_json_atomic(Path(job.out) / "extract.json", job.model_dump(mode="json"))
     start = time.perf_counter()
     if scheduler is not None:
@@ -148,6 +229,41 @@ def run(
     store.sweep_litter()
     text, failed = ex.summarize(store, results, time.perf_counter() - start)
     return notes + text, failed
+
+
+def check_names(job) -> None:
+    """--encoder and --vlm name an encoder and a VLM (presets or folders), else a UserError that
+    says which and suggests the closest preset."""
+    from pvi_pipeline.encoders import check_encoder_name, check_vlm_name
+
+    for name in job.encoders:
+        check_encoder_name(name)
+    if job.vlm:
+        check_vlm_name(job.vlm)
+
+
+def check_out_folder(out: Path) -> None:
+    """--out names a folder (the store), not a file."""
+    if out.exists() and not out.is_dir():
+        raise UserError(
+            f"--out {out}: is a file, not a folder; give the cache store's folder (e.g. caches/tc.zarr)"
+        )
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UserError(f"--out {out}: {parent} is a file, not a folder")
+            break
+
+
+def check_writable(folder: Path) -> None:
+    """UserError naming --out when the folder (or, before it exists, the nearest existing one
+    above it) cannot be written: read-only, or not ours."""
+    existing = next(p for p in (folder, *folder.parents) if p.exists())
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise UserError(
+            f"--out {folder}: {existing} is not writable (read-only, or another user's); "
+            "choose another --out or fix its permissions"
+        )
 
 
 def already_complete(store) -> str:

@@ -1,14 +1,17 @@
 """`pvi-pipeline params`: the paper's parameter breakdown for a method and aux encoder(s).
 
-    pvi-pipeline params --preset groot-n1.5 --method pvi --aux vjepa2-vitg-384
+    pvi-pipeline params --preset groot-n1.5 --method pvi --aux vjepa2
+    pvi-pipeline params --method pvi --aux vjepa2 --aux dinov2     # both encoders
     pvi-pipeline params --all
-    pvi-pipeline params --method pvi --aux vjepa2-vitg-384 --aux-positions   # + the position code
+    pvi-pipeline params --method pvi --aux vjepa2 --aux-positions   # + the position code
 
 Everything is built on the meta device (no weights, no memory): the action head and method from
 pvi_pipeline.models; the VLM (Eagle 2.5 as in GR00T N1.5, lm_head counted as its own tensor) and
 the aux encoders (V-JEPA2 ViT-g/384 encoder without predictor, DINOv2-giant) from the encoder
-presets' configs (`encoders.spec_from_preset`), the same ones extract uses. `--preset` changes the action head only; VLM and encoder rows are always the
-paper-size models. Read-only: writes nothing.
+presets' configs (`encoders.spec_from_preset`), the same ones extract uses. `--aux` takes the
+encoders' feature names, as train does (encoders/names.py); the old preset names and `both`
+still work, with a warning. `--preset` changes the action head only; VLM and encoder rows are
+always the paper-size models. Read-only: writes nothing.
 """
 
 from __future__ import annotations
@@ -18,12 +21,21 @@ from typing import Any
 
 import typer
 
-# --aux choice -> [(feature name, encoder config name)]
-AUX_CHOICES: dict[str, list[tuple[str, str]]] = {
-    "vjepa2-vitg-384": [("vjepa2", "vjepa2-vitg-384")],
-    "dinov2-giant": [("dinov2", "dinov2-giant")],
-    "both": [("vjepa2", "vjepa2-vitg-384"), ("dinov2", "dinov2-giant")],
-}
+# feature name -> the paper-size encoder preset whose config is counted
+PAPER_ENCODERS: dict[str, str] = {"vjepa2": "vjepa2-vitg-384", "dinov2": "dinov2-giant"}
+# what --all prints side by side
+ALL_AUX: list[tuple[str, ...]] = [("vjepa2",), ("dinov2",), ("vjepa2", "dinov2")]
+
+
+def aux_features(aux: str | list[str] | tuple[str, ...]) -> tuple[str, ...]:
+    """The --aux choice as feature names (old preset names and `both` accepted, with a warning)."""
+    from pvi_pipeline.encoders.names import feature_names
+
+    return tuple(feature_names([aux] if isinstance(aux, str) else aux, "--aux"))
+
+
+def aux_label(features: tuple[str, ...]) -> str:
+    return " + ".join(features)
 
 
 @functools.cache
@@ -50,14 +62,15 @@ def vlm_params() -> int:
 PAPER_VIEWS, PAPER_FRAMES = 3, 8
 
 
-def paper_aux_grids(aux: str) -> dict[str, list[int]]:
-    """{feature: [views, time slots, rows, cols]} of the `aux` choice's tokens in the paper's
+def paper_aux_grids(aux) -> dict[str, list[int]]:
+    """{feature: [views, time slots, rows, cols]} of the `aux` features' tokens in the paper's
     window (3 views x 8 frames): e.g. V-JEPA2 ViT-g/384 [3, 4, 24, 24], DINOv2-giant [3, 1, 27, 27]."""
     from pvi_pipeline.encoders import spec_from_preset
     from pvi_pipeline.training.factory import aux_token_grid
 
     grids = {}
-    for feature, enc in AUX_CHOICES[aux]:
+    for feature in aux_features(aux):
+        enc = PAPER_ENCODERS[feature]
         spec = spec_from_preset(enc)
         grids[feature] = aux_token_grid(spec, PAPER_FRAMES, spec.tokens(PAPER_FRAMES, PAPER_VIEWS), enc)
     return grids
@@ -66,11 +79,11 @@ def paper_aux_grids(aux: str) -> dict[str, list[int]]:
 def breakdown(
     preset: str = "groot-n1.5",
     method: str = "pvi",
-    aux: str = "vjepa2-vitg-384",
+    aux: str | list[str] | tuple[str, ...] = ("vjepa2",),
     aux_positions: bool = False,
     **method_kwargs: Any,
 ) -> dict[str, Any]:
-    """param_breakdown of `method` on `preset` with the `aux` encoder choice, frozen rows included.
+    """param_breakdown of `method` on `preset` with the `aux` encoder features, frozen rows included.
 
     aux_positions: the position-aware aux projector (`train --aux-positions`) in the paper's
     window; its code counts in the Plug-in branch row.
@@ -79,8 +92,7 @@ def breakdown(
     from pvi_pipeline.models.params import param_breakdown
     from pvi_pipeline.schemas.run import AUX_METHODS
 
-    if aux not in AUX_CHOICES:
-        raise UserError(f"--aux {aux!r} is not known; choose one of {', '.join(AUX_CHOICES)}")
+    aux = aux_features(aux)
     if aux_positions:
         if method not in AUX_METHODS:
             raise UserError(
@@ -88,7 +100,7 @@ def breakdown(
                 f"front of (methods with one: {', '.join(AUX_METHODS)})"
             )
         method_kwargs["aux_grids"] = paper_aux_grids(aux)
-    encoders = {feature: encoder_params(enc) for feature, enc in AUX_CHOICES[aux]}
+    encoders = {feature: encoder_params(PAPER_ENCODERS[feature]) for feature in aux}
     try:
         return param_breakdown(
             preset,
@@ -102,12 +114,13 @@ def breakdown(
         raise UserError(str(err)) from err
 
 
-def positions_note(preset: str, method: str, aux: str) -> str:
+def positions_note(preset: str, method: str, aux) -> str:
     """What --aux-positions adds to `method` (exact counts: the table rounds to 1e6)."""
     from pvi_pipeline.models.injection import AuxPositions
 
+    aux = aux_features(aux)
     grids = paper_aux_grids(aux)
-    widths = {f: encoder_params(enc)[1] for f, enc in AUX_CHOICES[aux]}
+    widths = {f: encoder_params(PAPER_ENCODERS[f])[1] for f in aux}
     parts = [
         f"{f} [{v} views, {t} time, {h} x {w} patches] -> ({v}+{t}+{h}+{w}) x {widths[f]} = "
         f"{AuxPositions.num_params(grids[f], widths[f]):,}"
@@ -127,7 +140,12 @@ def command(
     method: str = typer.Option(
         "pvi", help="Injection method: none, pvi, concat, controlnet, referencenet, controlvla."
     ),
-    aux: str = typer.Option("vjepa2-vitg-384", help="Aux encoder(s): vjepa2-vitg-384, dinov2-giant or both."),
+    aux: list[str] = typer.Option(
+        ["vjepa2"],
+        "--aux",
+        help="Aux encoder by feature name, as in train: vjepa2 (V-JEPA2 ViT-g/384) or dinov2 "
+        "(DINOv2-giant); repeat for both.",
+    ),
     all_: bool = typer.Option(False, "--all", help="Print every method x encoder side by side."),
     aux_positions: bool = typer.Option(
         False,
@@ -144,22 +162,23 @@ def command(
     from pvi_pipeline.schemas.run import AUX_METHODS
 
     if all_:
-        for aux_name in AUX_CHOICES:
+        for features in ALL_AUX:
             columns = {
-                m: breakdown(preset, m, aux_name, aux_positions=aux_positions and m in AUX_METHODS)
+                m: breakdown(preset, m, features, aux_positions=aux_positions and m in AUX_METHODS)
                 for m in list_methods()
             }
             extra = ", aux positions on for the aux methods" if aux_positions else ""
-            typer.echo(f"\n{preset}, aux = {aux_name} (none uses no aux encoder{extra})")
+            typer.echo(f"\n{preset}, aux = {aux_label(features)} (none uses no aux encoder{extra})")
             typer.echo(format_breakdowns(columns))
             if aux_positions:
                 for m in list_methods():
                     if m in AUX_METHODS:
-                        typer.echo(positions_note(preset, m, aux_name))
+                        typer.echo(positions_note(preset, m, features))
         return
-    bd = breakdown(preset, method, aux, aux_positions=aux_positions)
+    features = aux_features(aux)
+    bd = breakdown(preset, method, features, aux_positions=aux_positions)
     extra = ", aux positions on" if aux_positions else ""
-    typer.echo(f"{preset}, method = {method}, aux = {aux}{extra}")
-    typer.echo(format_breakdowns({f"{method}@{aux}": bd}))
+    typer.echo(f"{preset}, method = {method}, aux = {aux_label(features)}{extra}")
+    typer.echo(format_breakdowns({f"{method}@{'+'.join(features)}": bd}))
     if aux_positions:
-        typer.echo(positions_note(preset, method, aux))
+        typer.echo(positions_note(preset, method, features))

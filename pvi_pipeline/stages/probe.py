@@ -22,7 +22,10 @@ def command(
         ..., "--target", help="A field of observation.environment_state (e.g. box.x) or its index."
     ),
     feature: list[str] = typer.Option(
-        None, "--feature", help="Cached feature to probe (repeatable; default: every encoder and the VLM)."
+        None,
+        "--feature",
+        help="Cached feature to probe: vjepa2, dinov2, vl_embs (repeatable; default: every encoder "
+        "and the VLM).",
     ),
     max_samples: int = typer.Option(
         1500, "--max-samples", min=20, help="Samples drawn (seeded) from the cache."
@@ -32,6 +35,8 @@ def command(
 ) -> None:
     """Linear probe: R^2 of each cached feature for an object-state target, on held-out episodes."""
     from pvi_pipeline.cache.probe import format_probe, probe_cache
+    from pvi_pipeline.encoders.names import feature_name
 
-    result = probe_cache(cache, target, list(feature or []), max_samples=max_samples, folds=folds, seed=seed)
+    features = list(dict.fromkeys(feature_name(f, "--feature") for f in feature or []))  # preset names warn
+    result = probe_cache(cache, target, features, max_samples=max_samples, folds=folds, seed=seed)
     typer.echo(format_probe(result))

@@ -4,7 +4,8 @@
 
 Writes REPORT_DIR/report.md (per-task success table of the methods side by side, average and
 Δ vs the baseline, Wilson 95 % intervals, parameter breakdown of the runs), success.png,
-loss.png (from each run's metrics.jsonl) and report.json. Idempotent.
+loss.png (from each run's metrics.jsonl) and report.json, each replaced atomically (a killed
+report leaves the previous files). Idempotent. Evals with aborted rollouts are marked.
 """
 
 from __future__ import annotations

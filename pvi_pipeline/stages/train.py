@@ -9,10 +9,11 @@
     torchrun --nproc-per-node 2 -m pvi_pipeline train ...      # data parallel (gloo CPU / NCCL GPU)
 
 Writes `runs/NAME/` (config.json, checkpoints/<step>/, metrics.jsonl, loss.png, tb/ with --log
-tensorboard). Re-running with
-`--resume` continues exactly where the last complete checkpoint left off (on a finished run it
-says so and exits 0); SIGTERM / SIGUSR1 save a checkpoint and exit with code 75 (pre-empted:
-re-run with --resume), so `train && eval` never goes on with a partial model.
+tensorboard). An existing run folder is refused unless `--resume` (continues exactly where the
+last complete checkpoint left off; on a finished run it says so and exits 0) or `--overwrite`
+(starts over). SIGTERM / SIGUSR1 / Ctrl-C save a checkpoint and exit with code 75 (pre-empted:
+re-run with --resume), so `train && eval` never goes on with a partial model. A non-finite loss
+stops with exit code 2 and `failed.json` in the run folder.
 """
 
 from __future__ import annotations
@@ -21,120 +22,161 @@ from pathlib import Path
 
 import typer
 
+from pvi_pipeline.schemas.run import MAX_BATCH_SIZE
+
+_INPUTS = "Inputs"
+_METHOD = "Method"
+_SCHEDULE = "Schedule"
+_ABLATIONS = "Ablations"
+_LOW_DIM = "Low-dim / vision estimator"
+_RUNTIME = "Runtime"
+
 
 def command(
     cache: list[Path] = typer.Option(
-        ..., "--cache", help="Feature cache store (repeat for a multi-task mixture)."
+        ..., "--cache", help="Feature cache store (repeat for a multi-task mixture).", rich_help_panel=_INPUTS
     ),
-    method: str = typer.Option(
-        ..., help="base | none | pvi | concat | controlnet | referencenet | controlvla."
-    ),
-    out: Path = typer.Option(..., help="Run directory to write (runs/NAME)."),
-    preset: str = typer.Option(
-        "tiny",
-        help="Action-head size of a base run: tiny (CPU) or groot-n1.5 (paper). Fine-tunes take the "
-        "architecture from --init.",
-    ),
-    init: str = typer.Option(
-        None,
-        help="Base to fine-tune: a base run dir, one of its checkpoints, or N1.5 action-head weights: "
-        "a GR00T checkpoint folder (config.json + *.safetensors, sharded ok) or a .safetensors file "
-        "with keys action_head.* (backbone.* ignored). The head's dimensions come from the "
-        "action_head_cfg of the config.json in that folder / beside that file (so reduced-size heads "
-        "work); a lone .safetensors is read as the full-size groot-n1.5 head.",
-    ),
-    aux: list[str] = typer.Option(
-        None, "--aux", help="Cached encoder feature for the injection method (repeatable; default all)."
-    ),
-    steps: int = typer.Option(20_000, help="Optimizer steps (paper: 20k)."),
-    batch_size: int = typer.Option(32, help="Global batch size, split over data-parallel ranks."),
-    lr: float = typer.Option(1e-4, help="Peak learning rate (linear warmup 5%, then cosine)."),
-    checkpoint_every: int = typer.Option(1000, help="Checkpoint every N steps (and at the end)."),
-    log_every: int = typer.Option(10, help="metrics.jsonl line every N steps."),
-    log: str = typer.Option(
-        "jsonl",
-        "--log",
-        help="jsonl: metrics.jsonl + loss.png; tensorboard: also TensorBoard event files in OUT/tb/ "
-        "(the same scalars; needs pip install 'pvi-pipeline[tensorboard]').",
-    ),
-    seed: int = typer.Option(42, help="Seed for init, data order, noise and dropout."),
+    out: Path = typer.Option(..., help="Run directory to write (runs/NAME).", rich_help_panel=_INPUTS),
     task_weights: list[float] = typer.Option(
-        None, "--task-weights", help="Sampling weight per --cache, in the same order (repeatable)."
-    ),
-    env_state: bool = typer.Option(
-        False,
-        "--env-state",
-        help="low-dim mode: also condition on the cache's observation.environment_state (object poses)",
-    ),
-    no_zero_init: bool = typer.Option(
-        False, "--no-zero-init", help="Ablation: random-init projector/injectors."
-    ),
-    freeze_projector: bool = typer.Option(
-        False, "--freeze-projector", help="Ablation: freeze the aux projector."
-    ),
-    aux_positions: bool = typer.Option(
         None,
-        "--aux-positions/--plain-projector",
-        help="Position-aware injection, the default for the fine-tunes with an aux projector (pvi, "
-        "concat, controlnet, referencenet, controlvla): learned view, time-step and patch "
-        "row/column embeddings are added to each aux encoder's tokens before the projector, so the "
-        "branch knows where each token came from (the DiT's cross-attention and V-JEPA2's RoPE "
-        "tokens carry no position otherwise). (V+T+H+W) x d_E parameters per encoder; the step-0 "
-        "output still equals the base. --plain-projector: the paper's projector. Measured on "
-        "cued_pick: the position-aware branch chose the cued side in 82 % of 50 rollouts, the "
-        "plain one in 44 % (docs/results.md §4).",
-    ),
-    estimate_env_state: bool = typer.Option(
-        False,
-        "--estimate-env-state",
-        help="Base runs: the head predicts the cache's observation.environment_state (object poses) "
-        "from its VL tokens and feeds the prediction with the robot state, trained against the "
-        "cached value (MSE added to the loss). Eval then needs only the cameras: a vision-only "
-        "policy with privileged supervision in training. Measured on press_button: "
-        "docs/results.md §2.",
-    ),
-    env_estimator: str = typer.Option(
-        "attention",
-        "--env-estimator",
-        help="With --estimate-env-state: how the estimator reads the VL tokens. attention: a learned "
-        "query pools them, then an MLP. flat: one linear map of every token slot (the linear probe's "
-        "readout; needs --vl-positions). Measured on transfer_cube: docs/results.md §2.",
-    ),
-    vl_positions: bool = typer.Option(
-        False,
-        "--vl-positions",
-        help="Base runs: add learned position embeddings to the VL tokens, so the head's "
-        "cross-attention knows which camera and patch each token came from (N1.5's VLM tokens "
-        "carry that themselves; the tiny random VLM's barely do). Measured on press_button, "
-        "vision only: see docs/results.md §2.",
+        "--task-weights",
+        help="Sampling weight per --cache, in the same order (repeatable).",
+        rich_help_panel=_INPUTS,
     ),
     focus_frames: str = typer.Option(
         None,
         "--focus-frames",
         metavar="START:END",
-        help="Oversample the samples anchored at frames START..END-1 of every episode, where a "
-        "short part decides the rest (cued_pick: the arms start and choose a side at step 100, "
-        "so 84:112). Default: every sample equally often.",
+        help="Draw the samples anchored at frames START..END-1 of every episode more often (where a "
+        "task's decision is made). Default: every sample equally often.",
+        rich_help_panel=_INPUTS,
     ),
     focus_repeat: int = typer.Option(
-        4, "--focus-repeat", help="With --focus-frames: draw those samples this many times as often."
+        4,
+        "--focus-repeat",
+        help="With --focus-frames: draw those samples this many times as often.",
+        rich_help_panel=_INPUTS,
     ),
-    dropout: float = typer.Option(None, help="Override the preset's dropout (N1.5: 0.2)."),
-    device: str = typer.Option(None, help="cpu | cuda (default: cuda if available)."),
+    method: str = typer.Option(
+        ...,
+        help="base | none | pvi | concat | controlnet | referencenet | controlvla.",
+        rich_help_panel=_METHOD,
+    ),
+    init: str = typer.Option(
+        None,
+        help="Base to fine-tune: a base run dir or one of its checkpoints, or N1.5 action-head weights "
+        "(a GR00T checkpoint folder, or a .safetensors with action_head.* keys; the head's size comes "
+        "from the config.json beside it, else it is the full-size groot-n1.5 head).",
+        rich_help_panel=_METHOD,
+    ),
+    aux: list[str] = typer.Option(
+        None,
+        "--aux",
+        help="Cached encoder feature for the injection method, e.g. vjepa2 (repeatable; default all).",
+        rich_help_panel=_METHOD,
+    ),
+    preset: str = typer.Option(
+        "tiny",
+        help="Action-head size of a base run: tiny (CPU) or groot-n1.5 (paper). Fine-tunes take it "
+        "from --init.",
+        rich_help_panel=_METHOD,
+    ),
+    dropout: float = typer.Option(
+        None, help="Override the preset's dropout (N1.5: 0.2).", rich_help_panel=_METHOD
+    ),
+    steps: int = typer.Option(2000, help="Optimizer steps (paper: 20000).", rich_help_panel=_SCHEDULE),
+    batch_size: int = typer.Option(
+        32,
+        help=f"Global batch size, split over data-parallel ranks; at most the committed samples "
+        f"and {MAX_BATCH_SIZE}.",
+        rich_help_panel=_SCHEDULE,
+    ),
+    lr: float = typer.Option(
+        1e-4, help="Peak learning rate (linear warmup 5%, then cosine).", rich_help_panel=_SCHEDULE
+    ),
+    checkpoint_every: int = typer.Option(
+        1000, help="Checkpoint every N steps (and at the end).", rich_help_panel=_SCHEDULE
+    ),
+    log_every: int = typer.Option(10, help="metrics.jsonl line every N steps.", rich_help_panel=_SCHEDULE),
+    log: str = typer.Option(
+        "jsonl",
+        "--log",
+        help="jsonl: metrics.jsonl + loss.png; tensorboard: also event files in OUT/tb/ (needs "
+        "pip install 'pvi-pipeline[tensorboard]').",
+        rich_help_panel=_SCHEDULE,
+    ),
+    seed: int = typer.Option(
+        42, help="Seed for init, data order, noise and dropout.", rich_help_panel=_SCHEDULE
+    ),
+    no_zero_init: bool = typer.Option(
+        False, "--no-zero-init", help="Random-init projector/injectors.", rich_help_panel=_ABLATIONS
+    ),
+    freeze_projector: bool = typer.Option(
+        False, "--freeze-projector", help="Freeze the aux projector.", rich_help_panel=_ABLATIONS
+    ),
+    aux_positions: bool = typer.Option(
+        None,
+        "--aux-positions/--plain-projector",
+        help="Learned view, time-step and patch row/column embeddings added to each aux encoder's "
+        "tokens before the projector (default for the methods with one); --plain-projector: the "
+        "paper's projector.",
+        rich_help_panel=_ABLATIONS,
+    ),
+    env_state: bool = typer.Option(
+        False,
+        "--env-state",
+        help="Low-dim mode: also condition on the cache's observation.environment_state (object poses).",
+        rich_help_panel=_LOW_DIM,
+    ),
+    estimate_env_state: bool = typer.Option(
+        False,
+        "--estimate-env-state",
+        help="Base runs: predict observation.environment_state from the VL tokens and feed the "
+        "prediction with the robot state (trained against the cached value; eval needs only cameras).",
+        rich_help_panel=_LOW_DIM,
+    ),
+    env_estimator: str = typer.Option(
+        "attention",
+        "--env-estimator",
+        help="With --estimate-env-state, how the estimator reads the VL tokens: attention (a learned "
+        "query pools them) or flat (a linear map of every slot, needs --vl-positions).",
+        rich_help_panel=_LOW_DIM,
+    ),
+    vl_positions: bool = typer.Option(
+        False,
+        "--vl-positions",
+        help="Base runs: learned position embeddings on the VL tokens (which camera and patch each is).",
+        rich_help_panel=_LOW_DIM,
+    ),
+    device: str = typer.Option("cpu", help="Torch device: cpu, cuda or cuda:N.", rich_help_panel=_RUNTIME),
     threads: int = typer.Option(
         None,
         "--threads",
-        help="Torch CPU threads (default $OMP_NUM_THREADS, else cores // local ranks). Recorded in the "
-        "run; --resume reuses it, since another count changes the low bits of CPU results.",
+        help="Torch CPU threads (default $OMP_NUM_THREADS, else cores // local ranks); recorded, and "
+        "--resume reuses it (another count changes the low bits).",
+        rich_help_panel=_RUNTIME,
     ),
     resume: bool = typer.Option(
-        False, "--resume", help="Continue the run in --out from its last checkpoint."
+        False,
+        "--resume",
+        help="Continue the run in --out from its last checkpoint.",
+        rich_help_panel=_RUNTIME,
     ),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Delete --out and start again."),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Delete --out and start again.", rich_help_panel=_RUNTIME
+    ),
+    accept_cache_change: bool = typer.Option(
+        False,
+        "--accept-cache-change",
+        help="With --resume: go on although the cache's committed samples changed since the run "
+        "started (e.g. extract committed more episodes).",
+        rich_help_panel=_RUNTIME,
+    ),
 ) -> None:
     """Train from the feature cache; checkpoints are atomic and --resume is exact."""
     from pydantic import ValidationError
 
+    from pvi_pipeline.encoders.names import feature_name
     from pvi_pipeline.errors import Preempted, options_error
     from pvi_pipeline.schemas.run import TrainConfig, parse_frame_range, resolve_aux_positions
     from pvi_pipeline.training.session import train
@@ -146,7 +188,7 @@ def command(
             out=str(out),
             preset=preset,
             init=init,
-            aux=list(aux or []),
+            aux=[feature_name(a, "--aux") for a in aux or []],
             steps=steps,
             batch_size=batch_size,
             lr=lr,
@@ -173,7 +215,9 @@ def command(
         from pvi_pipeline.training.metrics import check_tensorboard
 
         check_tensorboard()
-    result = train(cfg, resume=resume, overwrite=overwrite, device=device)
+    result = train(
+        cfg, resume=resume, overwrite=overwrite, device=device, accept_cache_change=accept_cache_change
+    )
     import os
 
     if int(os.environ.get("RANK", "0")) == 0:
@@ -190,7 +234,11 @@ def command(
             f"{result.steps_per_s:.2f} steps/s; data wait {100 * result.data_wait_share:.1f}%"
         )
     if result.preempted:  # every rank: a partial model must not read as a finished one
+        by = _SIGNAL_NAMES.get(result.stop_signal or "", "a pre-emption signal")
         raise Preempted(
-            f"{out}: stopped at step {result.step}/{cfg.steps} on a pre-emption signal; the checkpoint "
-            f"is saved; run the same command with --resume to continue"
+            f"{out}: stopped at step {result.step}/{cfg.steps} by {by}; the checkpoint is saved; run the "
+            "same command with --resume to continue"
         )
+
+
+_SIGNAL_NAMES = {"SIGINT": "Ctrl-C (SIGINT)", "SIGTERM": "SIGTERM", "SIGUSR1": "SIGUSR1"}

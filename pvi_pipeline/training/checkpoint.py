@@ -1,13 +1,23 @@
-"""Atomic checkpoints: `checkpoints/<step>/{model.safetensors, training_state.pt}` plus `checkpoints/last`.
+"""Atomic checkpoints: `checkpoints/<step>/{model.safetensors, training_state.safetensors,
+checksums.json}` plus `checkpoints/last`.
 
 A checkpoint is written into a hidden temporary folder, fsynced, then renamed into place; `last`
 is replaced atomically after that. A folder that exists under its final name is therefore
 complete, and a crash mid-write leaves only a `.tmp-*` folder that readers skip (and the next
 save removes).
+
+Integrity: checksums.json records the sha256 of each file as written; loading the weights or the
+training state checks it, so a flipped byte is refused by name instead of trained or evaluated.
+No pickle: the training state is tensors in safetensors plus a JSON tree in its metadata
+(`state_codec`). Checkpoints from before (training_state.pt, no checksums) still load: the
+weights with a warning, the old state with `torch.load(weights_only=True)` and only numpy's
+array types allowed, so it cannot run code either.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import random
 import shutil
@@ -17,16 +27,27 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors import safe_open
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
 from pvi_pipeline.atomic import write_text_atomic
 from pvi_pipeline.errors import UserError
+from pvi_pipeline.training import state_codec
 
 MODEL_FILE = "model.safetensors"
-STATE_FILE = "training_state.pt"
+STATE_FILE = "training_state.safetensors"
+LEGACY_STATE_FILE = "training_state.pt"  # pickled; written before checkpoints avoided pickle
+CHECKSUM_FILE = "checksums.json"
 LAST_FILE = "last"
 TMP_PREFIX = ".tmp-"
+_STATE_KEY = "training_state"  # the JSON tree's key in the state file's safetensors metadata
+
+_warned_unchecked: set[Path] = set()  # old checkpoints named once per process, not per load
+
+
+def sha256_file(path: Path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def step_dirname(step: int) -> str:
@@ -45,30 +66,106 @@ class Checkpoint:
 
     @property
     def state_file(self) -> Path:
-        return self.path / STATE_FILE
+        """The training state: training_state.safetensors, or an old checkpoint's .pt."""
+        new = self.path / STATE_FILE
+        legacy = self.path / LEGACY_STATE_FILE
+        return legacy if legacy.is_file() and not new.is_file() else new
 
     def metadata(self) -> dict[str, str]:
         with safe_open(str(self.model_file), framework="pt") as f:
             return dict(f.metadata() or {})
 
     def load_weights(self, device: str | torch.device = "cpu") -> dict[str, torch.Tensor]:
+        """The weights, after checking their sha256 against the one recorded at save time."""
         from safetensors.torch import load_file
 
+        self.verify(MODEL_FILE)
         return load_file(str(self.model_file), device=str(device))
+
+    def recorded_checksums(self) -> dict[str, str] | None:
+        """{file name: sha256} written with the checkpoint; None for a checkpoint from before."""
+        path = self.path / CHECKSUM_FILE
+        if not path.is_file():
+            return None
+        try:
+            recorded = json.loads(path.read_text())["sha256"]
+        except (ValueError, KeyError, TypeError) as err:
+            raise UserError(
+                f"{path}: not a checksum record ({err}); the checkpoint folder is damaged"
+            ) from err
+        if not isinstance(recorded, dict):
+            raise UserError(f"{path}: not a checksum record; the checkpoint folder is damaged")
+        return recorded
+
+    def verify(self, name: str) -> None:
+        """UserError when file `name` of this checkpoint differs from the sha256 recorded at save."""
+        recorded = self.recorded_checksums()
+        path = self.path / name
+        if recorded is None:
+            if self.path not in _warned_unchecked:
+                _warned_unchecked.add(self.path)
+                print(
+                    f"warning: {self.path}: no {CHECKSUM_FILE} (a checkpoint from an older version); "
+                    "its files are loaded unchecked",
+                    file=sys.stderr,
+                )
+            return
+        expected = recorded.get(name)
+        if expected is None:
+            raise UserError(
+                f"{self.path / CHECKSUM_FILE}: records no sha256 for {name}; the checkpoint is damaged"
+            )
+        actual = sha256_file(path)
+        if actual != expected:
+            raise UserError(
+                f"{path}: sha256 is {actual}, but {expected} was recorded when it was saved; the file "
+                f"is damaged or was changed: restore it from a copy, or retrain (a run's --resume "
+                f"falls back to the previous checkpoint once {self.path.name} is deleted)"
+            )
 
     def identity(self) -> dict:
         """{"step", "weights_sha256"}: which weights these are (sha256 of the model file, 16 hex),
         recorded by eval so that a resumed eval never mixes rollouts of different weights."""
-        import hashlib
+        return {"step": self.step, "weights_sha256": sha256_file(self.model_file)[:16]}
 
-        with open(self.model_file, "rb") as f:
-            return {"step": self.step, "weights_sha256": hashlib.file_digest(f, "sha256").hexdigest()[:16]}
+    def load_training_state(self) -> dict:
+        """Optimizer, scheduler, RNG states and loader position; nothing is unpickled."""
+        if self.state_file.name == LEGACY_STATE_FILE:
+            return _load_legacy_state(self.state_file)
+        self.verify(STATE_FILE)
+        with safe_open(str(self.state_file), framework="pt") as f:
+            tree = (f.metadata() or {}).get(_STATE_KEY)
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+        if tree is None:
+            raise UserError(
+                f"{self.state_file}: no '{_STATE_KEY}' record in its metadata; not a training state"
+            )
+        return state_codec.decode(json.loads(tree), tensors)
 
-    def load_training_state(self, mmap: bool = False) -> dict:
-        """mmap: map the file instead of reading it (a cheap check that it opens; torch finds a
-        truncated zip at once)."""
-        # Our own file (optimizer state, RNG states, loader position): not an untrusted download.
-        return torch.load(self.state_file, map_location="cpu", weights_only=False, mmap=mmap)
+    def check_training_state(self) -> None:
+        """Raises when the training state would not load (checksum, header); reads no tensors
+        of a current checkpoint (the loop loads the one chosen)."""
+        if self.state_file.name == LEGACY_STATE_FILE:
+            _load_legacy_state(self.state_file, mmap=True)
+            return
+        self.verify(STATE_FILE)
+        with safe_open(str(self.state_file), framework="pt") as f:
+            json.loads((f.metadata() or {})[_STATE_KEY])
+
+
+def _load_legacy_state(path: Path, mmap: bool = False) -> dict:
+    """An old checkpoint's training_state.pt, read by torch's weights-only unpickler: tensors,
+    Python containers and numpy arrays (numpy's RNG key) only, so a crafted file runs no code."""
+    reconstruct = np.ndarray(0).__reduce__()[0]  # numpy's array unpickling function
+    try:
+        with torch.serialization.safe_globals([reconstruct, np.ndarray, np.dtype, type(np.dtype(np.uint32))]):
+            return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
+    except Exception as err:  # noqa: BLE001 - torn zip, unknown global: this state cannot be used
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise UserError(
+            f"{path}: this old-format training state does not load with torch's weights-only "
+            f"unpickler ({first[:200]}); nothing in it was run; start the run again with --overwrite"
+        ) from err
 
 
 def _fsync_dir(path: Path) -> None:
@@ -100,11 +197,12 @@ def save_checkpoint(
     tensors = {k: v.detach().to("cpu").contiguous() for k, v in weights.items()}
     try:
         save_file(tensors, str(tmp / MODEL_FILE), metadata={k: str(v) for k, v in metadata.items()})
-        torch.save(training_state, tmp / STATE_FILE)
-        for f in (MODEL_FILE, STATE_FILE):
+        _save_training_state(tmp / STATE_FILE, training_state)
+        _write_checksums(tmp, (MODEL_FILE, STATE_FILE))
+        for f in (MODEL_FILE, STATE_FILE, CHECKSUM_FILE):
             _fsync_file(tmp / f)
         _fsync_dir(tmp)
-    except (OSError, RuntimeError) as err:  # torch.save reports a full disk as a RuntimeError
+    except (OSError, SafetensorError) as err:  # safetensors reports a full disk as its own error
         shutil.rmtree(tmp, ignore_errors=True)
         previous = last_checkpoint(ckpt_root)
         kept = f"checkpoint {previous.path.name} is intact; " if previous else ""
@@ -125,8 +223,24 @@ def save_checkpoint(
     return Checkpoint(step, final)
 
 
+def _save_training_state(path: Path, state: dict) -> None:
+    tree, tensors = state_codec.encode(state)
+    save_file(tensors, str(path), metadata={_STATE_KEY: json.dumps(tree)})
+
+
+def _write_checksums(folder: Path, names: tuple[str, ...]) -> None:
+    """sha256 of each file as written, read back from disk (what a later load will hash)."""
+    record = {"sha256": {name: sha256_file(folder / name) for name in names}}
+    (folder / CHECKSUM_FILE).write_text(json.dumps(record, indent=2) + "\n")
+
+
+def has_training_state(path: Path) -> bool:
+    """A checkpoint folder's training state is there (current or old format)."""
+    return (path / STATE_FILE).is_file() or (path / LEGACY_STATE_FILE).is_file()
+
+
 def _is_complete(path: Path) -> bool:
-    if not ((path / MODEL_FILE).is_file() and (path / STATE_FILE).is_file()):
+    if not ((path / MODEL_FILE).is_file() and has_training_state(path)):
         return False
     try:  # a readable safetensors header: not a torn copy
         with safe_open(str(path / MODEL_FILE), framework="pt") as f:
@@ -170,7 +284,7 @@ def newest_resumable(ckpt_root: Path) -> Checkpoint | None:
     found = list_checkpoints(ckpt_root)
     for ckpt in reversed(found):
         try:
-            ckpt.load_training_state(mmap=True)
+            ckpt.check_training_state()
         except Exception as err:  # noqa: BLE001 - any unreadable file means: try an older one
             print(
                 f"warning: {ckpt.path}: cannot resume from it ({type(err).__name__}: {err}); "

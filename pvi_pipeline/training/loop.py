@@ -2,27 +2,40 @@
 
 Each step: next batch -> `policy.loss(batch)` -> backward (data parallel: DDP all-reduces the
 gradient buckets during it) -> clip -> AdamW -> LR schedule. Checkpoints every `checkpoint_every`
-steps, at the end, and when a pre-emption signal arrives. Resuming restores weights, optimizer,
-scheduler, every RNG and the loader position, so a resumed run repeats the uninterrupted one bit
-for bit.
+steps, at the end, and when a pre-emption signal (or Ctrl-C) arrives. Resuming restores weights,
+optimizer, scheduler, every RNG and the loader position, so a resumed run repeats the uninterrupted
+one bit for bit.
+
+A non-finite loss or gradient norm stops training before the optimizer step, so no NaN ever
+reaches the weights or a checkpoint: the error names the step, the batch's samples (and which of
+them carry non-finite inputs) and the last good checkpoint, and `failed.json` records it.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Iterable
-from contextlib import nullcontext
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
 import torch.distributed as dist
 
+from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas import keys
 from pvi_pipeline.schemas.run import TrainConfig
 from pvi_pipeline.training import distributed
-from pvi_pipeline.training.checkpoint import Checkpoint, capture_rng, restore_rng, save_checkpoint
+from pvi_pipeline.training.checkpoint import (
+    Checkpoint,
+    capture_rng,
+    last_checkpoint,
+    restore_rng,
+    save_checkpoint,
+)
 from pvi_pipeline.training.distributed import DistInfo
+from pvi_pipeline.training.failure import record_failure
 from pvi_pipeline.training.metrics import MetricsLog, plot_loss
 from pvi_pipeline.training.optim import make_optimizer, make_scheduler
 from pvi_pipeline.training.signals import PreemptionFlag
@@ -40,6 +53,7 @@ class LoopResult:
     steps_per_s: float
     losses: list[float] = field(default_factory=list)  # per-step global loss, this session
     already_complete: bool = False  # --resume found the run finished: nothing was trained
+    stop_signal: str | None = None  # the signal that pre-empted the run (SIGTERM, SIGINT, ...)
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
@@ -77,6 +91,7 @@ def train_loop(
     resume_from: Checkpoint | None = None,
     stop_after: int | None = None,
     progress: bool = True,
+    locate_sample: Callable[[int, int], str] | None = None,
 ) -> LoopResult:
     """Train `policy` for `cfg.steps` optimizer steps (or until `stop_after` / a pre-emption signal).
 
@@ -85,6 +100,8 @@ def train_loop(
                    batch; has `state_dict()` / `load_state_dict()` for exact resume.
     save_weights:  returns the tensors for `model.safetensors` (default: the trainable set).
     stop_after:    stop (with a checkpoint) after this many steps in total; for tests and benches.
+    locate_sample: (episode, frame) -> where that sample is stored (unit, cache), for the error
+                   of a non-finite step.
 
     Data parallel: each rank's loss is a masked mean over its own action steps; it is rescaled by
     (local count x world / global count) before the gradient average (DDP: sum over ranks / world),
@@ -142,7 +159,7 @@ def train_loop(
         return ck
 
     session_t0 = time.perf_counter()
-    with PreemptionFlag() as flag:
+    with PreemptionFlag() as flag, _closing(bar, log):
         while step < end:
             t0 = time.perf_counter()
             batch = to_device(next(iterator), device)
@@ -158,12 +175,17 @@ def train_loop(
             (loss.float() * scale).backward()  # DDP: gradients averaged over ranks when it returns
             distributed.check_reduced(reduced)
             grad_norm = torch.nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=False)
+            # global loss and (all-reduced) gradient norm: every rank takes the same decision
+            step_loss = distributed.all_sum(float(loss.detach().float()) * count, dist_info) / global_count
+            if not (math.isfinite(step_loss) and math.isfinite(float(grad_norm))):
+                raise _non_finite_step(
+                    step + 1, step_loss, float(grad_norm), batch, run_dir, dist_info, locate_sample
+                )
             lr = optimizer.param_groups[0]["lr"]
             optimizer.step()
             scheduler.step()
             step += 1
 
-            step_loss = distributed.all_sum(float(loss.detach().float()) * count, dist_info) / global_count
             losses.append(step_loss)
             last_loss = step_loss
             t2 = time.perf_counter()
@@ -202,9 +224,6 @@ def train_loop(
             if preempted:
                 break
 
-    if bar is not None:
-        bar.close()
-    log.close()
     return LoopResult(
         step=step,
         preempted=preempted,
@@ -213,7 +232,93 @@ def train_loop(
         data_wait_share=wait_total / max(time_total, 1e-9),
         steps_per_s=len(losses) / max(time_total, 1e-9),
         losses=losses,
+        stop_signal=flag.signal_name if preempted else None,
     )
+
+
+@contextmanager
+def _closing(bar, log: MetricsLog):
+    """Closes the progress bar and the metrics log however the loop ends (an error included)."""
+    try:
+        yield
+    finally:
+        if bar is not None:
+            bar.close()
+        log.close()
+
+
+def _non_finite_step(
+    at: int,
+    loss: float,
+    grad_norm: float,
+    batch: dict,
+    run_dir: Path,
+    info: DistInfo,
+    locate_sample: Callable[[int, int], str] | None,
+) -> UserError:
+    """The error (recorded in failed.json) of a step whose loss or gradient is not finite."""
+    values = (("loss", loss), ("gradient norm", grad_norm))
+    reason = "non-finite " + " and ".join(f"{name} {v}" for name, v in values if not math.isfinite(v))
+    last = last_checkpoint(run_dir / "checkpoints")
+    kept = f"the last good checkpoint is {last.path} (step {last.step})" if last else "no checkpoint yet"
+    if _non_finite_rows(batch):
+        advice = "the cache holds non-finite values: re-extract those episodes, then --resume continues"
+    else:
+        advice = "the training diverged: start over with a lower --lr (--overwrite)"
+    rank = f" (rank {info.rank}'s share)" if info.enabled else ""
+    message = (
+        f"{run_dir}: step {at}: {reason}; training stopped before the update (nothing of this step is "
+        f"saved); {kept}; batch{rank}: {describe_batch(batch, locate_sample)}; {advice}"
+    )
+    if info.is_main:
+        record_failure(run_dir, at, reason, message, last.path.name if last is not None else None)
+    return UserError(message)
+
+
+def describe_batch(
+    batch: dict, locate_sample: Callable[[int, int], str] | None = None, limit: int = 8
+) -> str:
+    """The batch's samples grouped by where they are stored (unit, cache, episode, task), and the
+    samples whose inputs are not finite, in one line."""
+    episodes, frames = batch.get(keys.B_EPISODE_INDEX), batch.get(keys.B_FRAME_INDEX)
+    if episodes is None or frames is None:
+        return "its samples carry no episode / frame index"
+    tasks = batch.get(keys.B_TASK_INDEX)
+    rows = list(zip(episodes.tolist(), frames.tolist(), strict=True))
+    task_of = tasks.tolist() if tasks is not None else [None] * len(rows)
+    groups: dict[tuple, list[int]] = {}
+    for (episode, frame), task in zip(rows, task_of, strict=True):
+        where = locate_sample(episode, frame) if locate_sample is not None else ""
+        groups.setdefault((where, episode, task), []).append(frame)
+    parts = []
+    for (where, episode, task), group in list(groups.items())[:limit]:
+        about = f"episode {episode}" + (f", task {task}" if task is not None else "")
+        head = f"{where} ({about})" if where else about
+        parts.append(f"{head} frames {', '.join(str(f) for f in sorted(group))}")
+    more = f" (+{len(groups) - limit} more)" if len(groups) > limit else ""
+    listing = f"{len(rows)} samples: {'; '.join(parts)}{more}"
+    bad = _non_finite_rows(batch)
+    if not bad:
+        return f"{listing}; every input is finite"
+    culprits = ", ".join(
+        f"episode {rows[r][0]} frame {rows[r][1]} in {'/'.join(names)}"
+        for r, names in list(bad.items())[:limit]
+    )
+    return f"{listing}; non-finite inputs: {culprits}"
+
+
+def _non_finite_rows(batch: dict, prefix: str = "") -> dict[int, list[str]]:
+    """{batch row: names of the float inputs with a NaN or inf in that row}."""
+    found: dict[int, list[str]] = {}
+    for name, value in batch.items():
+        if isinstance(value, dict):
+            for row, names in _non_finite_rows(value, f"{prefix}{name}.").items():
+                found.setdefault(row, []).extend(names)
+        elif isinstance(value, torch.Tensor) and value.is_floating_point() and value.ndim >= 1:
+            finite = torch.isfinite(value.detach()).reshape(value.shape[0], -1).all(dim=1)
+            for row in (~finite).nonzero().flatten().tolist():
+                found.setdefault(row, []).append(prefix + name)
+    return dict(sorted(found.items()))
 
 
 def _global_noise_fn(policy, cfg: TrainConfig, info: DistInfo):
@@ -297,8 +402,6 @@ def _training_state(step, optimizer, scheduler, loader, cfg: TrainConfig, info: 
 def _restore(
     ckpt: Checkpoint, trainable, optimizer, scheduler, loader, info: DistInfo, device
 ) -> tuple[int, float]:
-    from pvi_pipeline.errors import UserError
-
     weights = ckpt.load_weights("cpu")
     names = {n for n, _ in trainable}
     missing = sorted(names - set(weights))

@@ -5,9 +5,12 @@ runs/NAME/
                                     cache fingerprints, VLM / encoder / window specs, stats
   checkpoints/<step>/model.safetensors   trainable weights (base: the whole head); metadata
                                     names the method, step and the base identity they apply to
-  checkpoints/<step>/training_state.pt   optimizer, scheduler, RNG states, loader position
+  checkpoints/<step>/training_state.safetensors   optimizer, scheduler, RNG states, loader
+                                    position (tensors + a JSON tree: no pickle)
+  checkpoints/<step>/checksums.json sha256 of both files, checked whenever they are loaded
   checkpoints/last                  the newest complete checkpoint's folder name
   metrics.jsonl, loss.png, tb/      feedback (tb/ only when tensorboard is installed)
+  failed.json                       only after a non-finite step stopped training (`status` shows it)
 
 run = load_run("runs/pvi", device="cpu")
 actions = run.policy.sample(batch, steps=4)      # [B, horizon, action_dim], normalized

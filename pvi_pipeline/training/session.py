@@ -1,7 +1,8 @@
 """One `train` invocation: check everything, prepare the run dir, build, train, summarize.
 
-Order matters: every check that can fail (run dir state, caches, aux encoders, base and its
-fingerprint) runs before the process group, the model or the loader threads are created.
+Order matters: every check that can fail (device, run dir state, caches, aux encoders, batch
+size, base and its fingerprint, the committed sample set on a resume) runs before the process
+group, the model or the loader threads are created, and before anything is written.
 """
 
 from __future__ import annotations
@@ -17,12 +18,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pvi_pipeline.errors import UserError
+from pvi_pipeline.errors import UserError, check_device
 from pvi_pipeline.leases import OwnerLock
-from pvi_pipeline.schemas.cache import ENV_STATE_FEATURE
-from pvi_pipeline.schemas.run import AUX_METHODS, BaseRef, CacheRef, RunRecord, TrainConfig
+from pvi_pipeline.schemas.cache import ENV_STATE_FEATURE, VLM_FEATURE
+from pvi_pipeline.schemas.run import AUX_METHODS, MAX_BATCH_SIZE, BaseRef, CacheRef, RunRecord, TrainConfig
 from pvi_pipeline.training import distributed
-from pvi_pipeline.training.checkpoint import last_checkpoint, newest_resumable, require_checkpoint
+from pvi_pipeline.training.checkpoint import (
+    has_training_state,
+    last_checkpoint,
+    newest_resumable,
+    require_checkpoint,
+)
 from pvi_pipeline.training.factory import (
     aux_token_grid,
     head_config_to_dict,
@@ -34,6 +40,7 @@ from pvi_pipeline.training.factory import (
     record_aux_grids,
     weights_identity,
 )
+from pvi_pipeline.training.failure import clear_failure
 from pvi_pipeline.training.loop import LoopResult, train_loop
 from pvi_pipeline.training.run import CONFIG_FILE, read_record, write_record
 
@@ -80,6 +87,7 @@ def _open_caches(cfg: TrainConfig):
         if s.window != first.window:
             raise UserError(f"{s.path}: window spec {s.window} differs from {first.path}'s {first.window}")
     for s in stores:
+        _require_vlm_tokens(s)
         if s.manifest().num_rows == 0:
             raise UserError(
                 f"{s.path}: the cache has no committed samples (empty manifest.parquet); "
@@ -87,6 +95,51 @@ def _open_caches(cfg: TrainConfig):
             )
         _warn_incomplete(s)
     return stores
+
+
+def _require_vlm_tokens(store) -> None:
+    """Every method's action head cross-attends to the VLM's tokens: a cache without them
+    (extract --vlm none) can feed probes, not training."""
+    if VLM_FEATURE not in store.features:
+        raise UserError(
+            f"{store.path}: the cache holds no VLM token embeddings ('{VLM_FEATURE}'; extracted with "
+            "--vlm none), and the action head of every method reads them; re-extract it with a VLM "
+            "(e.g. `pvi-pipeline extract ... --vlm vlm-tiny`) into another --out"
+        )
+
+
+def committed_sample_set(store) -> tuple[int, int, str]:
+    """(samples, units, digest) of the cache's committed samples, from its manifest (what the
+    loader reads): the digest is a sha256 over the sorted (unit, sample count) pairs."""
+    import hashlib
+    from collections import Counter
+
+    counts = Counter(store.manifest().column("unit").to_pylist())
+    text = "\n".join(f"{unit}\t{n}" for unit, n in sorted(counts.items()))
+    return sum(counts.values()), len(counts), "sha256:" + hashlib.sha256(text.encode()).hexdigest()
+
+
+def cache_ref(store) -> CacheRef:
+    samples, units, digest = committed_sample_set(store)
+    return CacheRef(
+        path=str(Path(store.path).resolve()),
+        fingerprint=store.fingerprint,
+        samples=samples,
+        units=units,
+        sample_set=digest,
+    )
+
+
+def _check_batch_size(cfg: TrainConfig, caches: list[CacheRef], world_size: int) -> None:
+    """The global batch fits the training set (and a sane bound), and splits over the ranks."""
+    samples = sum(c.samples or 0 for c in caches)
+    top = min(samples, MAX_BATCH_SIZE)
+    if cfg.batch_size > top:
+        where = f"the {samples} committed samples of {', '.join(c.path for c in caches)}"
+        bound = where if samples <= MAX_BATCH_SIZE else f"the upper bound {MAX_BATCH_SIZE}"
+        raise UserError(f"--batch-size {cfg.batch_size} is out of range [1, {top}] (at most {bound})")
+    if cfg.batch_size % world_size:
+        raise UserError(f"--batch-size {cfg.batch_size} does not split over {world_size} ranks evenly")
 
 
 def _warn_incomplete(store) -> None:
@@ -172,7 +225,7 @@ def is_groot_folder(path: Path) -> bool:
         and not (path / "checkpoints").is_dir()
         and (path / "config.json").is_file()
         and any(path.glob("*.safetensors"))
-        and not (path / "training_state.pt").is_file()
+        and not has_training_state(path)
     )
 
 
@@ -308,7 +361,7 @@ def prepare(cfg: TrainConfig, world_size: int = 1) -> Prepared:
     stores = _open_caches(cfg)
     first = stores[0]
     aux = _resolve_aux(cfg, stores)
-    vl_tokens, vlm_width = (int(n) for n in first.features["vl_embs"][0])  # [S, D]
+    vl_tokens, vlm_width = (int(n) for n in first.features[VLM_FEATURE][0])  # [S, D]
     head_cfg = make_head_config(
         cfg.preset, vlm_width, cfg.dropout, vl_positions=vl_tokens if cfg.vl_positions else 0
     )
@@ -317,15 +370,15 @@ def prepare(cfg: TrainConfig, world_size: int = 1) -> Prepared:
     # The run keeps the stats of what it reads: environment_state only in low-dim mode.
     low_dim = bool(head_cfg.get("env_state_dim", 0))
     stats = {k: v for k, v in first.stats.items() if k != ENV_STATE_FEATURE or low_dim}
-    if cfg.batch_size % world_size:
-        raise UserError(f"--batch-size {cfg.batch_size} does not split over {world_size} ranks evenly")
+    caches = [cache_ref(s) for s in stores]
+    _check_batch_size(cfg, caches, world_size)
     record = RunRecord(
         train=cfg,
         head=head_cfg,
         aux=aux,
         aux_dims={a: int(first.features[a][0][-1]) for a in aux},  # [N, d_E]
         aux_grids=_aux_grids(stores, aux) if cfg.aux_positions else {},
-        caches=[CacheRef(path=str(Path(s.path).resolve()), fingerprint=s.fingerprint) for s in stores],
+        caches=caches,
         base=base_ref,
         vlm=first.vlm,
         encoders={a: first.encoders[a] for a in aux},
@@ -341,13 +394,34 @@ def check_run_dir(out: Path, resume: bool, overwrite: bool) -> None:
         raise UserError(
             "--resume and --overwrite are exclusive: resume continues a run, overwrite deletes it"
         )
-    exists = out.exists() and any(out.iterdir())
-    if resume and not (out / CONFIG_FILE).is_file():
+    is_run = (out / CONFIG_FILE).is_file()
+    if resume and not is_run:
         raise UserError(f"{out}: nothing to resume (no {CONFIG_FILE}); drop --resume to start the run")
-    if exists and not (resume or overwrite):
+    if resume or overwrite or not (out.exists() and any(out.iterdir())):
+        return
+    if not is_run:
         raise UserError(
-            f"{out}: run directory exists; pass --resume to continue it or --overwrite to start it again"
+            f"{out}: the folder is not empty and holds no run (no {CONFIG_FILE}); pick another --out, "
+            "or --overwrite deletes its contents and starts the run there"
         )
+    raise UserError(
+        f"{out}: holds a run ({_progress(out)}); re-run with --resume to continue it, or with "
+        "--overwrite to delete it and start over"
+    )
+
+
+def check_out_path(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out}: is a file, not a run directory; pick another --out")
+
+
+def _progress(out: Path) -> str:
+    ckpt = last_checkpoint(out / "checkpoints")
+    try:
+        total = f" of {read_record(out).train.steps}"
+    except UserError:
+        total = ""
+    return f"last checkpoint at step {ckpt.step}{total}" if ckpt else "no checkpoint yet"
 
 
 def _same_paths(settings: dict) -> dict:
@@ -369,7 +443,9 @@ def _check_train_config(out: Path, cfg: TrainConfig, stored: RunRecord) -> None:
         )
 
 
-def _check_resume_record(out: Path, stored: RunRecord, record: RunRecord) -> None:
+def _check_resume_record(out: Path, stored: RunRecord, record: RunRecord, accept_cache_change: bool) -> bool:
+    """Refuses a resume that would train on other data or ranks; True when the committed sample
+    set changed and `accept_cache_change` lets the run go on with it (the record is rewritten)."""
     if [c.fingerprint for c in stored.caches] != [c.fingerprint for c in record.caches]:
         raise UserError(f"{out}: the caches changed since the run started (fingerprints differ)")
     if stored.world_size != record.world_size:
@@ -377,6 +453,27 @@ def _check_resume_record(out: Path, stored: RunRecord, record: RunRecord) -> Non
             f"{out}: the run used {stored.world_size} data-parallel ranks, this resume has {record.world_size}; "
             "an exact resume needs the same --nproc-per-node"
         )
+    changed = [
+        (old, new)
+        for old, new in zip(stored.caches, record.caches, strict=True)
+        if old.sample_set is not None and old.sample_set != new.sample_set
+    ]
+    if not changed:
+        return False
+    what = "; ".join(
+        f"{new.path}: {old.samples} samples in {old.units} episodes then, {new.samples} in {new.units} now"
+        for old, new in changed
+    )
+    if not accept_cache_change:
+        raise UserError(
+            f"{out}: the committed samples of the training cache changed since the run started ({what}); "
+            "a resume would go on with other data: pass --accept-cache-change to continue on the new set, "
+            "or --overwrite to start over on it"
+        )
+    import sys
+
+    print(f"warning: {out}: continuing on the changed cache (--accept-cache-change): {what}", file=sys.stderr)
+    return True
 
 
 def default_threads() -> int:
@@ -458,6 +555,26 @@ def make_loader(cfg: TrainConfig, record: RunRecord, info: distributed.DistInfo,
     return BackgroundBatches(loader) if background else loader
 
 
+def sample_locator(caches: list[str]) -> Callable[[int, int], str]:
+    """(episode, frame) -> "unit U of CACHE" ("" if no manifest lists it) for the error of a
+    non-finite step; the manifests are read on the first call only (after a failure)."""
+    where: dict[tuple[int, int], list[str]] = {}
+
+    def locate(episode: int, frame: int) -> str:
+        if not where:
+            from pvi_pipeline.cache import CacheStore
+
+            for path in caches:
+                table = CacheStore.open(path).manifest().to_pydict()
+                for unit, e, f in zip(
+                    table["unit"], table["episode_index"], table["frame_index"], strict=True
+                ):
+                    where.setdefault((int(e), int(f)), []).append(f"unit {unit} of {path}")
+        return " or ".join(where.get((int(episode), int(frame)), []))
+
+    return locate
+
+
 def _finished(out: Path, cfg: TrainConfig) -> LoopResult | None:
     """The result of a run whose last checkpoint already reached cfg.steps, else None."""
     ckpt = last_checkpoint(out / "checkpoints")
@@ -483,16 +600,21 @@ def train(
     *,
     resume: bool = False,
     overwrite: bool = False,
-    device: str | None = None,
+    device: str = "cpu",
     stop_after: int | None = None,
     progress: bool = True,
+    accept_cache_change: bool = False,
 ) -> LoopResult:
     """Train (or resume) the run `cfg.out`. Rank, world size and device are read here, once.
 
     `--resume` on a run that already reached `cfg.steps` checks the settings and returns at
-    once (`already_complete`): re-invoking a finished run is a no-op, not an error.
+    once (`already_complete`): re-invoking a finished run is a no-op, not an error. A resume on
+    a cache whose committed samples changed is refused unless `accept_cache_change`.
     """
     out = Path(cfg.out)
+    # before the lock file: a refusal writes nothing
+    device = check_device(device or "cpu", "--device")
+    check_out_path(out)
     # One writer per run directory: ranks of one torchrun job share rank 0's lock.
     owner = OwnerLock(out, "train run") if int(os.environ.get("RANK", "0")) == 0 else nullcontext()
     with owner:
@@ -504,6 +626,7 @@ def train(
             device=device,
             stop_after=stop_after,
             progress=progress,
+            accept_cache_change=accept_cache_change,
         )
 
 
@@ -513,9 +636,10 @@ def _train_owned(
     *,
     resume: bool,
     overwrite: bool,
-    device: str | None,
+    device: str,
     stop_after: int | None,
     progress: bool,
+    accept_cache_change: bool,
 ) -> LoopResult:
     check_run_dir(out, resume, overwrite)
     stored = read_record(out) if resume else None
@@ -524,13 +648,12 @@ def _train_owned(
         done = _finished(out, cfg)
         if done is not None:
             return done
-    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    dev = torch.device(device)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     prepared = prepare(cfg, world_size=world)
     record = prepared.record
     record.torch_threads = resolve_threads(cfg, stored)
-    if resume:
-        _check_resume_record(out, stored, record)
+    cache_changed = resume and _check_resume_record(out, stored, record, accept_cache_change)
 
     previous_threads = torch.get_num_threads()
     torch.set_num_threads(record.torch_threads)
@@ -546,6 +669,9 @@ def _train_owned(
             out.mkdir(parents=True, exist_ok=True)
             if not resume:
                 write_record(out, record)
+            elif cache_changed:  # the run goes on with the new set: the next resume checks against it
+                write_record(out, stored.model_copy(update={"caches": record.caches}))
+            clear_failure(out)  # this attempt trains again; a new failure records itself
         distributed.barrier(info)
         if resume:
             resume_from = newest_resumable(out / "checkpoints")  # None: killed before the first one
@@ -585,6 +711,7 @@ def _train_owned(
                 resume_from=resume_from,
                 stop_after=stop_after,
                 progress=progress,
+                locate_sample=sample_locator(cfg.caches),
             )
         finally:
             loader.close()

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 from pvi_pipeline.training.checkpoint import last_checkpoint, list_checkpoints
+from pvi_pipeline.training.failure import FAILURE_FILE, read_failure
 from pvi_pipeline.training.metrics import read_metrics
 
 
@@ -15,7 +16,8 @@ def _duration(seconds: float) -> str:
 
 
 def run_status(run_dir: str | Path) -> str:
-    """A few lines: method, step / total, last loss, checkpoints, elapsed training time."""
+    """A few lines: method, step / total, last loss, checkpoints, elapsed training time, and
+    whether it finished or failed (failed.json: a run stopped on a non-finite step is never done)."""
     run_dir = Path(run_dir)
     lines = [f"run {run_dir}"]
     total = None
@@ -50,6 +52,14 @@ def run_status(run_dir: str | Path) -> str:
         lines.append(f"  checkpoints {shown}{more}; last {last.step if last else '-'}")
     else:
         lines.append("  no complete checkpoint yet")
-    if total and step >= total:
+    failure = read_failure(run_dir)
+    if failure is not None:
+        kept = failure.get("last_checkpoint")
+        kept = f"; last good checkpoint {kept}" if kept else ""
+        lines.append(
+            f"  FAILED at step {failure.get('step')}: {failure.get('reason') or failure.get('error')}{kept} "
+            f"(the whole error: {run_dir / FAILURE_FILE})"
+        )
+    elif total and step >= total:
         lines.append("  done")
     return "\n".join(lines)
