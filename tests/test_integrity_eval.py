@@ -408,7 +408,7 @@ def test_eval_out_that_is_a_file_or_read_only_is_one_line(tmp_path, monkeypatch,
     args = ["eval", "--policy", "zero", "--task", "press_button", *TINY, "--out"]
     assert cli.run([*args, str(afile)]) == 2
     err = capsys.readouterr().err
-    assert f"--out {afile}: a file, not a folder" in err and len(err.splitlines()) == 1
+    assert f"--out {afile}: is a file, not a folder" in err and len(err.splitlines()) == 1
     assert afile.read_text() == "x"
 
     readonly = tmp_path / "ro"
@@ -421,7 +421,7 @@ def test_eval_out_that_is_a_file_or_read_only_is_one_line(tmp_path, monkeypatch,
     monkeypatch.setattr(os, "access", read_only)
     assert cli.run([*args, str(readonly)]) == 2
     err = capsys.readouterr().err
-    assert f"--out {readonly}: the folder is not writable" in err and len(err.splitlines()) == 1
+    assert f"--out {readonly}: {readonly} is not writable" in err and len(err.splitlines()) == 1
     assert list(readonly.iterdir()) == []
 
 

@@ -28,7 +28,6 @@ run (other settings, another writer holding the folder) writes nothing.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import typer
@@ -36,6 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.evaluation.seeds import EVAL_SEED_BASE
+from pvi_pipeline.paths import check_out_folder
 
 SEED_STRIDE = 100_000  # candidate seeds of run `seed` are seed * SEED_STRIDE + k, k < SEED_STRIDE
 # The largest --seed whose candidate seeds all stay below eval's rollout seeds (and int32).
@@ -99,20 +99,6 @@ def _check_seeds(cfg: DemosConfig) -> None:
             f"more than {SEED_STRIDE}: the candidate seeds of one --seed are seed*{SEED_STRIDE} + k, "
             f"k < {SEED_STRIDE}; lower --max-attempts or --episodes"
         )
-
-
-def _check_out(out: Path) -> None:
-    """--out is a folder this process can write (created if missing), before anything is written."""
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out}: is a file, not a folder; give a folder for the dataset")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise UserError(
-            f"--out {out}: cannot create the folder ({err.strerror}); choose another --out"
-        ) from err
-    if not os.access(out, os.W_OK | os.X_OK):
-        raise UserError(f"--out {out}: the folder is not writable; choose another --out")
 
 
 def _check_resume(cfg: DemosConfig) -> None:
@@ -207,7 +193,7 @@ def run(cfg: DemosConfig) -> Path:
             write_preview(out)
         return out
     env_names = env_state_names(cfg)
-    _check_out(out)
+    check_out_folder(out, "the dataset", create=True)
 
     with LeRobotWriter(
         out,

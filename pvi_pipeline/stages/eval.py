@@ -19,12 +19,12 @@ failures, are reported, and make the command exit 1.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import typer
 
 from pvi_pipeline.errors import PartialFailure, UserError, check_device, options_error
+from pvi_pipeline.paths import check_out_folder
 
 _POLICY = "Policy (one of --run, --server, --policy)"
 _ROLLOUTS = "Rollouts"
@@ -159,7 +159,7 @@ def command(
         )
     except ValidationError as err:
         raise options_error("eval", err) from None
-    _check_out(out)
+    check_out_folder(out, "the eval", create=True)
     result = run_eval(cfg, overwrite=overwrite)
     _print_results(result.eval_info, result.out)
     _fail_if_aborted(result.eval_info, result.out)
@@ -196,20 +196,6 @@ def _eval_tasks(
             "pass --task (`pvi-pipeline tasks` lists them)"
         )
     return names
-
-
-def _check_out(out: Path) -> None:
-    """--out must be a folder this process can write (one line, not a traceback, otherwise)."""
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out}: a file, not a folder; give a folder path (it is created)")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise UserError(
-            f"--out {out}: cannot create the folder ({err.strerror}); give a writable folder"
-        ) from None
-    if not os.access(out, os.W_OK | os.X_OK):
-        raise UserError(f"--out {out}: the folder is not writable; give a writable folder")
 
 
 def _print_results(info: dict, out: Path) -> None:

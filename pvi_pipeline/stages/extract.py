@@ -12,13 +12,13 @@ made with other settings is refused unless --overwrite. Layout: docs/cache_forma
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
 import typer
 
-from pvi_pipeline.errors import PartialFailure, UserError, check_device, check_range, options_error
+from pvi_pipeline.errors import PartialFailure, check_device, check_range, options_error
+from pvi_pipeline.paths import check_out_folder
 
 _DATA = "Input and output"
 _MODELS = "Models"
@@ -202,7 +202,7 @@ def run(
 
     check_range("--workers", workers, 1)
     check_names(job)
-    check_out_folder(Path(job.out))
+    check_out_folder(job.out, "the cache store (e.g. caches/tc.zarr)", writable=False)
     if not dry_run:  # a dry run may plan a GPU run from a CPU node
         check_device(job.device)
     # A dry run plans from configs alone: it never hashes (possibly multi-GB) weights.
@@ -212,11 +212,11 @@ def run(
         return notes + plan_text(plan.layout, plan.units, samples_per_s), 0
     ex.check_batch_size(job, plan, workers if scheduler is None else 1)
     if not (Path(job.out) / "zarr.json").exists() or overwrite:
-        check_writable(Path(job.out))
+        check_out_folder(job.out, "the cache store")
     store = ex.prepare_store(job, plan, overwrite=overwrite)
     if not ex.pending_units(store):  # loads no model, decodes nothing
         return notes + already_complete(store), 0
-    check_writable(store.path)
+    check_out_folder(store.path, "the cache store")  # a finished store may be read-only; this one is written
     write_json_atomic(Path(job.out) / "extract.json", job.model_dump(mode="json"))
     start = time.perf_counter()
     if scheduler is not None:
@@ -240,30 +240,6 @@ def check_names(job) -> None:
         check_encoder_name(name)
     if job.vlm:
         check_vlm_name(job.vlm)
-
-
-def check_out_folder(out: Path) -> None:
-    """--out names a folder (the store), not a file."""
-    if out.exists() and not out.is_dir():
-        raise UserError(
-            f"--out {out}: is a file, not a folder; give the cache store's folder (e.g. caches/tc.zarr)"
-        )
-    for parent in out.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise UserError(f"--out {out}: {parent} is a file, not a folder")
-            break
-
-
-def check_writable(folder: Path) -> None:
-    """UserError naming --out when the folder (or, before it exists, the nearest existing one
-    above it) cannot be written: read-only, or not ours."""
-    existing = next(p for p in (folder, *folder.parents) if p.exists())
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise UserError(
-            f"--out {folder}: {existing} is not writable (read-only, or another user's); "
-            "choose another --out or fix its permissions"
-        )
 
 
 def already_complete(store) -> str:

@@ -20,6 +20,7 @@ import torch
 
 from pvi_pipeline.errors import UserError, check_device
 from pvi_pipeline.leases import OwnerLock
+from pvi_pipeline.paths import check_out_folder
 from pvi_pipeline.schemas.cache import ENV_STATE_FEATURE, VLM_FEATURE
 from pvi_pipeline.schemas.run import AUX_METHODS, MAX_BATCH_SIZE, BaseRef, CacheRef, RunRecord, TrainConfig
 from pvi_pipeline.training import distributed
@@ -410,11 +411,6 @@ def check_run_dir(out: Path, resume: bool, overwrite: bool) -> None:
     )
 
 
-def check_out_path(out: Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out}: is a file, not a run directory; pick another --out")
-
-
 def _progress(out: Path) -> str:
     ckpt = last_checkpoint(out / "checkpoints")
     try:
@@ -614,7 +610,7 @@ def train(
     out = Path(cfg.out)
     # before the lock file: a refusal writes nothing
     device = check_device(device or "cpu", "--device")
-    check_out_path(out)
+    check_out_folder(out, "the run")
     # One writer per run directory: ranks of one torchrun job share rank 0's lock.
     owner = OwnerLock(out, "train run") if int(os.environ.get("RANK", "0")) == 0 else nullcontext()
     with owner:
