@@ -163,3 +163,21 @@ def test_base_head_settings_reach_the_base_train_only(tmp_path: Path):
     flat_alone = quick.model_dump() | {"base": quick.base.model_dump() | {"env_estimator": "flat"}}
     with pytest.raises(ValueError, match="env_estimator 'flat' needs estimate_env_state and vl_positions"):
         ExperimentConfig.model_validate(flat_alone)
+
+
+def test_train_steps_run_on_the_chosen_device_without_changing_their_keys(tmp_path: Path):
+    """train's default device is cpu: the planner passes --train-device to every train step at
+    run time, and the artifacts' folders (keys) do not depend on it."""
+    from pvi_pipeline.stages.experiment import _argv_now
+
+    cfg = load_experiment("quickstart")
+    plan = plan_experiment(cfg, tmp_path)
+    trains = [s for s in plan.steps if s.argv[0] == "train"]
+    assert trains and all("--device" not in s.argv for s in trains)
+    for step in trains:
+        argv = _argv_now(step, "cuda:1")
+        assert argv[argv.index("--device") + 1] == "cuda:1"
+        assert _argv_now(step)[_argv_now(step).index("--device") + 1] == "cpu"
+    others = [s for s in plan.steps if s.argv[0] != "train"]
+    assert all(_argv_now(s, "cuda") == s.argv for s in others)
+    assert [s.output for s in plan_experiment(cfg, tmp_path).steps] == [s.output for s in plan.steps]

@@ -497,3 +497,34 @@ def test_workers_die_with_their_parent(tmp_path):
     assert alive == [], f"workers {alive} outlived the killed extract"
     text, failed = run(_job([tmp_path / "ds"], out), progress=False)  # and the store resumes
     assert failed == 0
+
+
+def test_extract_stats_leave_out_an_episode_whose_file_changed(tmp_path):
+    """A finite but changed row must not reach the normalization statistics: the stats skip the
+    episodes whose files no longer match the writer's manifest (their units fail by name)."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from pvi_pipeline.cache.extraction import dataset_stats
+    from pvi_pipeline.data.lerobot import load_episode
+
+    from pvi_pipeline.data.lerobot import open_dataset
+
+    ds = make_dataset(tmp_path / "ds", episodes=3, length=8, packed=False)
+    clean = dataset_stats([open_dataset(ds)])
+    (path,) = [
+        p
+        for p in sorted((ds / "data").rglob("*.parquet"))
+        if 1 in set(pq.read_table(p, columns=["episode_index"]).column(0).to_pylist())
+    ]
+    table = pq.read_table(path)
+    i = table.schema.get_field_index("observation.state")
+    rows = [[v + 100.0 for v in r] for r in table.column(i).to_pylist()]  # finite, and wrong
+    pq.write_table(
+        table.set_column(i, table.schema.field(i), pa.array(rows, type=table.schema.field(i).type)), path
+    )
+    stats = dataset_stats([open_dataset(ds)])
+    good = np.concatenate([load_episode(ds, e).state for e in (0, 2)])
+    assert np.allclose(stats["state"]["mean"], good.mean(axis=0), atol=1e-5)
+    assert not np.allclose(stats["state"]["mean"], clean["state"]["mean"])  # episode 1 is left out

@@ -187,6 +187,23 @@ def test_a_flipped_byte_in_the_weights_is_refused_by_eval_init_and_resume(cache,
     assert last_checkpoint(out / "checkpoints").step == 2  # nothing trained on the damaged weights
 
 
+def test_a_deleted_final_checkpoint_is_refused_not_replaced_by_an_older_step(cache, tmp_path):
+    """eval / serve must use the weights `last` names: when those are gone, an older step is not
+    silently evaluated in their place (--resume may still start from it)."""
+    from pvi_pipeline.training.checkpoint import require_checkpoint
+    from pvi_pipeline.training.run import load_run
+
+    out = tmp_path / "run"
+    train(_cfg(cache, out, steps=4), progress=False)
+    final = last_checkpoint(out / "checkpoints")
+    assert final.step == 4
+    final.model_file.unlink()
+    for load in (load_run, require_checkpoint):
+        with pytest.raises(UserError, match="checkpoints/last names step 4, but its files are missing"):
+            load(out)
+    assert last_checkpoint(out / "checkpoints").step == 2  # what --resume falls back to
+
+
 def test_a_checkpoint_without_recorded_hashes_still_loads_with_one_warning(cache, tmp_path, capsys):
     from pvi_pipeline.training.run import load_run
 

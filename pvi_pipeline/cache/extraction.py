@@ -252,14 +252,15 @@ def dataset_stats(infos: list[Any], env_state: bool = False) -> dict[str, dict[s
 
     Computed by the coordinator from the parquet rows (no video decoded) before workers start,
     so they are fixed in the root attributes. Only good episodes count: one whose rows are
-    missing a column, have another width than info.json declares, hold NaN/inf or name a task
-    the dataset does not have is left out
-    here, and its unit fails on its own, naming the file, episode and field.
+    missing a column, have another width than info.json declares, hold NaN/inf, name a task
+    the dataset does not have, or whose files fail their page checksums or the writer's sha256
+    manifest is left out here, and its unit fails on its own, naming the file, episode and field.
     """
     import pyarrow as pa
     import pyarrow.compute as pc
     import pyarrow.parquet as pq
 
+    from pvi_pipeline.data.lerobot import DatasetError, verify_episode_files
     from pvi_pipeline.data.stats import compute_stats
 
     columns = [OBS_STATE, ACTION] + ([OBS_ENV_STATE] if env_state else [])
@@ -270,14 +271,22 @@ def dataset_stats(infos: list[Any], env_state: bool = False) -> dict[str, dict[s
         for path in sorted((Path(info.root) / "data").rglob("*.parquet")):
             tasked = "task_index" in pq.read_schema(path).names  # optional: load_episode reads 0
             try:
-                table = pq.read_table(path, columns=[*parts, "episode_index", *["task_index"] * tasked])
-            except (pa.ArrowInvalid, KeyError):  # a column missing from this file
+                table = pq.read_table(
+                    path,
+                    columns=[*parts, "episode_index", *["task_index"] * tasked],
+                    page_checksum_verification=True,
+                )
+            except (pa.ArrowInvalid, KeyError, OSError):  # a column missing, or damaged bytes
                 continue
             eps = table.column("episode_index").to_numpy()
             for ep in np.unique(eps):
                 rows = table.take(np.flatnonzero(eps == ep))
                 task = rows.column("task_index")[0].as_py() if tasked else 0
                 if int(ep) not in wanted or (info.tasks and task not in info.tasks):
+                    continue
+                try:
+                    verify_episode_files(info, int(ep))
+                except DatasetError:  # its files changed since they were written
                     continue
                 values = {}
                 for key in parts:

@@ -264,10 +264,13 @@ def run_cli(argv: list[str]) -> None:
         raise PartialFailure(f"`pvi-pipeline {' '.join(argv)}` exited with code {rc}; the later steps did not run")
 
 
-def _argv_now(step: Step) -> list[str]:
+def _argv_now(step: Step, train_device: str = "cpu") -> list[str]:
     argv = list(step.argv)
-    if argv[0] == "train" and step.output.exists():
-        argv.append("--resume")  # a run dir left by an earlier (possibly killed) attempt
+    if argv[0] == "train":
+        # where training runs is not a setting of the result (it is not in the run's key)
+        argv += ["--device", train_device]
+        if step.output.exists():
+            argv.append("--resume")  # a run dir left by an earlier (possibly killed) attempt
     return argv
 
 
@@ -275,7 +278,9 @@ def _is_finetune(step: Step) -> bool:
     return step.argv[0] == "train" and "--init" in step.argv
 
 
-def run_plan(plan: Plan, cfg: ExperimentConfig, root: Path, scheduler: str | None = None) -> None:
+def run_plan(
+    plan: Plan, cfg: ExperimentConfig, root: Path, scheduler: str | None = None, train_device: str = "cpu"
+) -> None:
     """Run the steps in order. With a Dask scheduler, the fine-tunes (independent of each other
     once the base run exists) run concurrently on the cluster; extract and eval spread their own
     work units over it through their `--scheduler` flag."""
@@ -291,10 +296,10 @@ def run_plan(plan: Plan, cfg: ExperimentConfig, root: Path, scheduler: str | Non
         step = steps[i]
         if scheduler and _is_finetune(step):
             batch = [s for s in steps[i:] if _is_finetune(s)]
-            _run_on_cluster(batch, scheduler)
+            _run_on_cluster(batch, scheduler, train_device)
             steps = [s for s in steps if s not in batch[1:]]
         else:
-            argv = _argv_now(step)
+            argv = _argv_now(step, train_device)
             if argv[0] == "report":
                 _link_evals(plan, exp_dir)
             typer.secho(f"[{i + 1}/{len(steps)}] {step.title}: pvi-pipeline {' '.join(argv)}", bold=True)
@@ -304,10 +309,10 @@ def run_plan(plan: Plan, cfg: ExperimentConfig, root: Path, scheduler: str | Non
         i += 1
 
 
-def _run_on_cluster(batch: list[Step], scheduler: str) -> None:
+def _run_on_cluster(batch: list[Step], scheduler: str, train_device: str) -> None:
     from distributed import Client
 
-    argvs = [_argv_now(s) for s in batch]
+    argvs = [_argv_now(s, train_device) for s in batch]
     for argv in argvs:
         typer.secho(f"[dask] pvi-pipeline {' '.join(argv)}", bold=True)
     t0 = time.perf_counter()
@@ -335,6 +340,9 @@ def command(
         help="Dask scheduler address (tcp://HOST:PORT): extract and eval units and the fine-tunes run on the cluster.",
     ),
     dry_run: bool = typer.Option(False, "--dry-run", help="Print the planned commands and exit."),
+    train_device: str = typer.Option(
+        "cpu", "--train-device", help="Device of the train steps (train --device): cpu, cuda, cuda:N."
+    ),
 ) -> None:
     """Run one of the paper's studies at a chosen scale, reusing every artifact it can.
 
@@ -348,5 +356,7 @@ def command(
         for s in plan.steps:
             typer.echo("pvi-pipeline " + " ".join(s.argv))
         return
-    run_plan(plan, cfg, out, scheduler)
+    from pvi_pipeline.errors import check_device
+
+    run_plan(plan, cfg, out, scheduler, check_device(train_device, "--train-device"))
     typer.secho(f"report: {plan.report / 'report.md'}", fg=typer.colors.GREEN)

@@ -261,13 +261,24 @@ def list_checkpoints(ckpt_root: Path) -> list[Checkpoint]:
     return sorted(found, key=lambda c: c.step)
 
 
-def last_checkpoint(ckpt_root: Path) -> Checkpoint | None:
-    """The checkpoint `last` names if it is complete, else the newest complete one, else None."""
+def last_checkpoint(ckpt_root: Path, strict: bool = False) -> Checkpoint | None:
+    """The checkpoint `last` names if it is complete, else the newest complete one, else None.
+
+    strict: for the stages that use a run's weights (eval, serve, a fine-tune's base): when
+    `last` names a checkpoint whose files are gone or damaged, raise instead of silently
+    falling back to an older step.
+    """
     last = ckpt_root / LAST_FILE
     if last.is_file():
         name = last.read_text().strip()
         if name.isdigit() and _is_complete(ckpt_root / name):
             return Checkpoint(int(name), ckpt_root / name)
+        if strict and name.isdigit():
+            raise UserError(
+                f"{ckpt_root / name}: checkpoints/last names step {int(name)}, but its files are missing "
+                f"or damaged ({MODEL_FILE} must open); `train --resume` redoes it from the newest intact "
+                "checkpoint"
+            )
     found = list_checkpoints(ckpt_root)
     return found[-1] if found else None
 
@@ -305,7 +316,7 @@ def require_checkpoint(path: Path) -> Checkpoint:
     """A run dir (its last checkpoint) or a checkpoint dir, as a Checkpoint; UserError otherwise."""
     path = Path(path)
     if (path / "checkpoints").is_dir():
-        ckpt = last_checkpoint(path / "checkpoints")
+        ckpt = last_checkpoint(path / "checkpoints", strict=True)
         if ckpt is None:
             raise UserError(f"{path}: run has no complete checkpoint under checkpoints/")
         return ckpt
