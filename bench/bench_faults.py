@@ -30,6 +30,10 @@ next stage must then exit 2 with an error that names the damaged unit or file, a
 success (for a dataset, a changed file may instead change the dataset's identity, which makes
 `extract` refuse the cache that was built from the old content).
 
+Scenario (h): `demos` SIGKILLs itself at the k-th metadata write of the writer's finalize (for
+every k, and once after the last), then the same command is re-run: the dataset must equal the
+uninterrupted reference, as for the random kills.
+
 Prints a markdown table (scenario | runs | identical | refused (as expected) | failed) and the total
 wall time, writes OUT/faults.json with every run's details (kill point, return codes, identity) and
 keeps every log under OUT/logs/. Exits 1 if any run is not identical or not refused as expected.
@@ -72,6 +76,7 @@ SCENARIOS = [
     "corrupt-cache",
     "corrupt-weights",
     "corrupt-dataset",
+    "demos-finalize",
 ]
 TITLES = {
     "extract": "extract: SIGKILL, re-run",
@@ -85,8 +90,13 @@ TITLES = {
     "corrupt-cache": "(e) cache chunk flipped / deleted / truncated: train refuses",
     "corrupt-weights": "(f) model.safetensors flipped / deleted / truncated: eval and --init refuse",
     "corrupt-dataset": "(g) data parquet flipped / deleted / truncated: extract refuses",
+    "demos-finalize": "(h) demos: SIGKILL at each write of finalize, re-run",
 }
+# The writes LeRobotWriter.finalize makes (tasks, episodes, stats, seeds, info, checksum manifest):
+# scenario (h) kills the command at each of them, and once after the last.
+FINALIZE_WRITES = 6
 CORRUPTIONS = ("flip", "delete", "truncate")
+CORRUPT_CACHE_STEPS = 150  # about 4 epochs of the 5-episode reference cache at batch 4
 
 
 # --- running commands ------------------------------------------------------------------------
@@ -105,16 +115,24 @@ class Bench:
             "TQDM_DISABLE": "1",
         }
 
-    def start(self, name: str, argv: list[str]) -> subprocess.Popen:
-        """Start `python -m pvi_pipeline argv` in its own session; stdout+stderr to logs/name.log."""
+    def start(
+        self, name: str, argv: list[str], prelude: str | None = None, env: dict | None = None
+    ) -> subprocess.Popen:
+        """Start `python -m pvi_pipeline argv` in its own session; stdout+stderr to logs/name.log.
+
+        prelude: Python run in the command's process before the CLI (a fault to inject)."""
         log = open(self.logs / f"{name}.log", "w")
         log.write("$ pvi-pipeline " + " ".join(argv) + "\n")
         log.flush()
+        if prelude is None:
+            cmd = [sys.executable, "-m", "pvi_pipeline", *argv]
+        else:
+            cmd = [sys.executable, "-c", prelude + "\nfrom pvi_pipeline.cli import main\nmain()", *argv]
         proc = subprocess.Popen(
-            [sys.executable, "-m", "pvi_pipeline", *argv],
+            cmd,
             stdout=log,
             stderr=subprocess.STDOUT,
-            env=self.env,
+            env=self.env | (env or {}),
             cwd=self.out,
             start_new_session=True,
         )
@@ -131,8 +149,8 @@ class Bench:
             proc.wait()
             return -999  # our own mark: timed out
 
-    def run(self, name: str, argv: list[str]) -> dict:
-        proc = self.start(name, argv)
+    def run(self, name: str, argv: list[str], prelude: str | None = None, env: dict | None = None) -> dict:
+        proc = self.start(name, argv, prelude, env)
         rc = self.wait(proc)
         return {"rc": rc, "wall_s": round(time.perf_counter() - proc.t0, 2), "log": str(proc.log_path)}
 
@@ -212,9 +230,13 @@ def litter(root: Path) -> list[str]:
 # --- what "identical" means per stage ---------------------------------------------------------
 
 
-def extract_state(store: Path) -> dict:
-    from _extract_fixtures import array_digests
+def array_digests(store: Path) -> dict[str, str]:
+    from _extract_fixtures import array_digests as digests
 
+    return digests(store)
+
+
+def extract_state(store: Path) -> dict:
     from pvi_pipeline.cache import CacheStore
 
     return {"digests": array_digests(store), "manifest": CacheStore.open(store).manifest()}
@@ -579,47 +601,75 @@ class Campaign:
 
     # --- corruption: the stage after the damage must refuse it, by name ----------------------
 
-    def corrupt_case(self, scenario: str, mode: str, original: Path, pick, argv_of) -> None:
-        """Copy `original`, damage one file of it (`pick(copy)` chooses it), run the next stage
-        (`argv_of(copy)`), and require exit code 2 with the damaged file or unit named."""
-        start = time.perf_counter()
+    def corrupt_case(
+        self, scenario: str, mode: str, original: Path, pick, runs, codes=(2,), unchanged=None
+    ) -> None:
+        """Copy `original`, damage one file of it (`pick(copy)` chooses it and the names an error
+        may give), run each of `runs` ((label, argv_of(copy)) pairs) and require an exit code in
+        `codes`, the damage named, no traceback, and `unchanged()` (if given) still True."""
         copy = self.out / scenario / mode / original.name
         shutil.rmtree(copy.parent, ignore_errors=True)
         copy.parent.mkdir(parents=True)
         shutil.copytree(original, copy, symlinks=True)
-        target, names = pick(copy)
-        what = damage(target, mode, self.rng)
-        res = self.bench.run(f"{scenario}-{mode}", argv_of(copy))
-        text = log_tail(res["log"], 4000)
-        named = [n for n in names if n in text]
-        traceback = "Traceback" in text
-        ok = res["rc"] == 2 and bool(named) and not traceback
-        detail = (
-            f"{what}; rc {res['rc']}, "
-            + (f"names {named[0]!r}" if named else f"names none of {names}")
-            + ("; printed a traceback" if traceback else "")
-            + f": {text.strip().splitlines()[-1][:200] if text.strip() else ''}"
-        )
-        self.record(scenario, index=mode, rc=res["rc"], named=named, ok=ok, refused=ok, detail=detail,
-                    wall_s=round(time.perf_counter() - start, 2))  # fmt: skip
+        target, names, *value_bytes = pick(copy)
+        what = damage(target, mode, self.rng, *value_bytes)
+        for label, argv_of in runs:
+            start = time.perf_counter()
+            res = self.bench.run(f"{scenario}-{mode}-{label}", argv_of(copy))
+            text = log_tail(res["log"], 4000)
+            named = [n for n in names if n in text]
+            traceback = "Traceback" in text
+            intact = unchanged is None or unchanged()
+            ok = res["rc"] in codes and bool(named) and not traceback and intact
+            detail = (
+                f"{what}; {label}: rc {res['rc']}, "
+                + (f"names {named[0]!r}" if named else f"names none of {names}")
+                + ("; printed a traceback" if traceback else "")
+                + ("" if intact else "; CHANGED the existing store")
+                + f": {text.strip().splitlines()[-1][:240] if text.strip() else ''}"
+            )
+            self.record(scenario, index=f"{mode}/{label}", rc=res["rc"], named=named, ok=ok, refused=ok,
+                        detail=detail, wall_s=round(time.perf_counter() - start, 2))  # fmt: skip
+
+    def demos_finalize(self) -> None:
+        ref = self.reference("demos")
+        for k in range(FINALIZE_WRITES + 1):
+            path = self.out / "demos-finalize" / f"kill-{k}"
+            start = time.perf_counter()
+            killed = self.bench.run(f"demos-finalize-{k}", self.demos_argv(path), prelude=KILL_IN_FINALIZE,
+                                    env={"BENCH_KILL_AT_WRITE": str(k)})  # fmt: skip
+            rerun = self.bench.run(f"demos-finalize-{k}-rerun", self.demos_argv(path))
+            same, detail = (
+                compare_demos(path, ref) if rerun["rc"] == 0 else (False, f"re-run rc {rerun['rc']}")
+            )
+            was_killed = killed["rc"] == -signal.SIGKILL
+            if not was_killed:
+                detail = f"the command was not killed at write {k} (rc {killed['rc']}); " + detail
+            self.record("demos-finalize", index=k, kill={"at_write": k, "rc_killed": killed["rc"],
+                        "signalled": was_killed}, rerun=rerun, identical=same, ok=same and was_killed,
+                        detail=detail, wall_s=round(time.perf_counter() - start, 2))  # fmt: skip
 
     def corrupt_cache(self) -> None:
         self.reference("extract")
 
-        def pick(store: Path):
-            units = sorted(p.name for p in (store / "vjepa2").iterdir() if p.is_dir())
+        def pick(store: Path):  # a VLM-token chunk: the base run reads those (not the aux features)
+            units = sorted(p.name for p in (store / "vl_embs").iterdir() if p.is_dir())
             unit = self.rng.choice(units)
-            chunks = sorted(p for p in (store / "vjepa2" / unit).iterdir() if p.name.startswith("c"))
-            return self.rng.choice(chunks), [unit, "episode"]
+            chunks = sorted(p for p in (store / "vl_embs" / unit).iterdir() if p.name.startswith("c"))
+            meta = json.loads((store / "vl_embs" / unit / "zarr.json").read_text())
+            width = {"float32": 4, "bfloat16": 2, "float16": 2, "uint16": 2}.get(meta["data_type"])
+            return self.rng.choice(chunks), [unit], width
 
         def argv_of(store: Path) -> list[str]:
             argv = self.train_argv(self.out / "corrupt-cache" / f"run-{store.parent.name}")
             argv[argv.index("--cache") + 1] = str(store)
+            # a few epochs (the loader draws each sample once per epoch), so every chunk is read
+            argv[argv.index("--steps") + 1] = str(CORRUPT_CACHE_STEPS)
             return argv
 
         for mode in CORRUPTIONS:
             shutil.rmtree(self.out / "corrupt-cache" / f"run-{mode}", ignore_errors=True)
-            self.corrupt_case("corrupt-cache", mode, self.ref_cache, pick, argv_of)
+            self.corrupt_case("corrupt-cache", mode, self.ref_cache, pick, [("train", argv_of)])
 
     def corrupt_weights(self) -> None:
         self.reference("train")
@@ -635,7 +685,15 @@ class Campaign:
                 argv[argv.index("--run") + 1] = str(run)
                 return argv
 
-            self.corrupt_case("corrupt-weights", mode, self.ref_run, pick, eval_argv)
+            def init_argv(run: Path, mode=mode) -> list[str]:
+                tune = self.out / "corrupt-weights" / f"finetune-{mode}"
+                shutil.rmtree(tune, ignore_errors=True)
+                argv = self.train_argv(tune)
+                argv[argv.index("--method") + 1] = "none"
+                return [*argv, "--init", str(run)]
+
+            runs = [("eval", eval_argv), ("train --init", init_argv)]
+            self.corrupt_case("corrupt-weights", mode, self.ref_run, pick, runs)
 
     def corrupt_dataset(self) -> None:
         self.reference("extract")
@@ -643,27 +701,80 @@ class Campaign:
         def pick(dataset: Path):
             files = sorted((dataset / "data").rglob("*.parquet"))
             target = self.rng.choice(files)
-            return target, [str(target.relative_to(dataset)), target.name]
-
-        def argv_of(dataset: Path) -> list[str]:
-            # extract onto a copy of the cache built from the undamaged dataset: a damaged file must
-            # be refused (or make the dataset a different one), never reused or half-written
-            store = self.out / "corrupt-dataset" / f"store-{dataset.parent.name}"
-            shutil.rmtree(store, ignore_errors=True)
-            shutil.copytree(self.ref_cache, store)
-            argv = self.extract_argv(store)
-            argv[argv.index("--dataset") + 1] = str(dataset)
-            return argv
+            # a fresh store names the file; the store made from the old content says the
+            # dataset's identity differs from the one it was made from
+            return target, [str(target.relative_to(dataset)), target.name, "identity"]
 
         for mode in CORRUPTIONS:
-            self.corrupt_case("corrupt-dataset", mode, self.dataset, pick, argv_of)
+            old = self.out / "corrupt-dataset" / f"store-old-{mode}"  # made from the undamaged dataset
+            fresh = self.out / "corrupt-dataset" / f"store-new-{mode}"
+            shutil.rmtree(old, ignore_errors=True)
+            shutil.rmtree(fresh, ignore_errors=True)
+            shutil.copytree(self.ref_cache, old)
+            before = array_digests(old)
+
+            def onto(store: Path):
+                def argv_of(dataset: Path) -> list[str]:
+                    argv = self.extract_argv(store)
+                    argv[argv.index("--dataset") + 1] = str(dataset)
+                    return argv
+
+                return argv_of
+
+            # onto the old store: refused (exit 2), the store untouched; into a new one: the
+            # damaged episodes fail by name (exit 1), or the dataset is refused (exit 2)
+            runs = [("extract onto its old store", onto(old)), ("extract into a new store", onto(fresh))]
+            self.corrupt_case("corrupt-dataset", mode, self.dataset, pick, runs, codes=(1, 2),
+                              unchanged=lambda old=old, before=before: array_digests(old) == before)  # fmt: skip
 
 
-def damage(path: Path, mode: str, rng: random.Random) -> str:
-    """Flip one byte, delete the file or cut it to half; says what was done."""
+# Run before the CLI in scenario (h): SIGKILL this process at finalize's k-th metadata write.
+KILL_IN_FINALIZE = """
+import os, signal
+from pvi_pipeline.data import lerobot_writer as w
+
+KILL_AT = int(os.environ["BENCH_KILL_AT_WRITE"])
+state = {"inside": False, "writes": 0}
+
+
+def counted(real):
+    def write(*args, **kwargs):
+        if state["inside"]:
+            if state["writes"] == KILL_AT:
+                os.kill(os.getpid(), signal.SIGKILL)
+            state["writes"] += 1
+        return real(*args, **kwargs)
+    return write
+
+
+w.write_json_atomic = counted(w.write_json_atomic)
+w.fmt.write_parquet_atomic = counted(w.fmt.write_parquet_atomic)
+finalize = w.LeRobotWriter.finalize
+
+
+def finalize_then_die(self, *args, **kwargs):
+    state["inside"] = True
+    out = finalize(self, *args, **kwargs)
+    if KILL_AT >= state["writes"]:  # after the last write, before the command returns
+        os.kill(os.getpid(), signal.SIGKILL)
+    return out
+
+
+w.LeRobotWriter.finalize = finalize_then_die
+"""
+
+
+def damage(path: Path, mode: str, rng: random.Random, value_bytes: int | None = None) -> str:
+    """Flip one byte, delete the file or cut it to half; says what was done.
+
+    value_bytes: the file is raw little-endian floats of this width: flip the top byte of one
+    value (sign and exponent bits, the flip that turns a value into garbage). A flip of mantissa
+    bits leaves a plausible value that only a checksum of the chunk can catch."""
     size = path.stat().st_size
     if mode == "flip":
         at = rng.randrange(size)
+        if value_bytes:
+            at = at - at % value_bytes + value_bytes - 1
         with open(path, "r+b") as f:
             f.seek(at)
             byte = f.read(1)[0]

@@ -111,3 +111,37 @@ def test_experiment_step_with_nonzero_exit_stops_the_plan(monkeypatch):
     with pytest.raises(PartialFailure, match="exited with code 1"):
         run_cli(["boom"])
     run_cli(["fine"])  # exit code 0 goes on
+
+
+def test_every_writing_stage_refuses_an_out_that_is_a_file_or_read_only(tmp_path, monkeypatch, capsys):
+    """Item 12 of issue #31 for all the stages at once: one line, exit code 2, nothing written.
+    (The stages' own tests run them further; here each is refused before it reads its inputs.)"""
+    import os
+
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    readonly = tmp_path / "ro"
+    readonly.mkdir()
+    access = os.access  # the tests run as root, which may write anywhere: fake a read-only folder
+
+    def read_only(path, mode, **kw):
+        return access(path, mode, **kw) and not (str(path) == str(readonly) and mode & os.W_OK)
+
+    monkeypatch.setattr(os, "access", read_only)
+    missing = str(tmp_path / "missing")
+    stages = {
+        "demos": ["demos", "--task", "press_button", "--episodes", "1", "--out"],
+        "extract": ["extract", "--dataset", missing, "--out"],
+        "train": ["train", "--cache", missing, "--method", "base", "--out"],
+        "eval": ["eval", "--policy", "zero", "--task", "press_button", "--episodes", "1", "--out"],
+        "report": ["report", missing, "--out"],
+        "quickstart": ["quickstart", "--out"],
+        "experiment": ["experiment", "quickstart", "--out"],
+    }
+    for stage, argv in stages.items():
+        for out in (afile, readonly / "sub"):
+            capsys.readouterr()
+            assert cli.run([*argv, str(out)]) == 2, (stage, out)
+            err = capsys.readouterr().err.strip()
+            assert f"--out {out}" in err and len(err.splitlines()) == 1, (stage, err)
+    assert afile.read_text() == "x" and list(readonly.iterdir()) == []

@@ -265,18 +265,21 @@ def dataset_stats(infos: list[Any], env_state: bool = False) -> dict[str, dict[s
 
     columns = [OBS_STATE, ACTION] + ([OBS_ENV_STATE] if env_state else [])
     parts: dict[str, list[np.ndarray]] = {k: [] for k in columns}
+    left_out: list[str] = []  # why episodes were left out, for the error when none is left
     for info in infos:
         wanted = set(info.episodes)
         dims = {k: int(info.features.get(k, {}).get("shape", [0])[0]) for k in columns}
-        for path in sorted((Path(info.root) / "data").rglob("*.parquet")):
-            tasked = "task_index" in pq.read_schema(path).names  # optional: load_episode reads 0
+        files = sorted({Path(info.root) / info.locations[e].data_path for e in wanted})
+        for path in files:
             try:
+                tasked = "task_index" in pq.read_schema(path).names  # optional: load_episode reads 0
                 table = pq.read_table(
                     path,
                     columns=[*parts, "episode_index", *["task_index"] * tasked],
                     page_checksum_verification=True,
                 )
-            except (pa.ArrowInvalid, KeyError, OSError):  # a column missing, or damaged bytes
+            except (pa.ArrowInvalid, KeyError, OSError) as err:  # missing, a column missing, damaged
+                left_out.append(f"{path}: {str(err).splitlines()[0]}")
                 continue
             eps = table.column("episode_index").to_numpy()
             for ep in np.unique(eps):
@@ -286,7 +289,8 @@ def dataset_stats(infos: list[Any], env_state: bool = False) -> dict[str, dict[s
                     continue
                 try:
                     verify_episode_files(info, int(ep))
-                except DatasetError:  # its files changed since they were written
+                except DatasetError as err:  # its files changed since they were written
+                    left_out.append(str(err))
                     continue
                 values = {}
                 for key in parts:
@@ -299,7 +303,8 @@ def dataset_stats(infos: list[Any], env_state: bool = False) -> dict[str, dict[s
                         for k, v in values.items():
                             parts[k].append(v)
     if not parts[OBS_STATE]:
-        raise UserError(f"extract: no episode with finite state/action in {[str(i.root) for i in infos]}")
+        why = f"; e.g. {'; '.join(left_out[:2])}" if left_out else ""
+        raise UserError(f"extract: no episode with finite state/action in {[str(i.root) for i in infos]}{why}")
     names = {OBS_STATE: "state", ACTION: "action", OBS_ENV_STATE: ENV_STATE_FEATURE}
     return {names[k]: compute_stats(np.concatenate(v)) for k, v in parts.items()}
 

@@ -350,6 +350,9 @@ def command(
     OUT/experiments/NAME/plan.txt); re-running the same experiment continues where it stopped.
     The report lands in OUT/experiments/NAME/report/.
     """
+    from pvi_pipeline.paths import check_out_folder
+
+    check_out_folder(out, "the experiments' artifacts", writable=not dry_run)
     cfg = load_experiment(name).scaled(scale)
     plan = plan_experiment(cfg, out, scheduler)
     if dry_run:

@@ -202,7 +202,9 @@ def run(
 
     check_range("--workers", workers, 1)
     check_names(job)
-    check_out_folder(job.out, "the cache store (e.g. caches/tc.zarr)", writable=False)
+    # a new store (or --overwrite) is written at once; a finished one may be read-only
+    fresh = overwrite or not (Path(job.out) / "zarr.json").exists()
+    check_out_folder(job.out, "the cache store (e.g. caches/tc.zarr)", writable=fresh and not dry_run)
     if not dry_run:  # a dry run may plan a GPU run from a CPU node
         check_device(job.device)
     # A dry run plans from configs alone: it never hashes (possibly multi-GB) weights.
@@ -211,8 +213,6 @@ def run(
     if dry_run:
         return notes + plan_text(plan.layout, plan.units, samples_per_s), 0
     ex.check_batch_size(job, plan, workers if scheduler is None else 1)
-    if not (Path(job.out) / "zarr.json").exists() or overwrite:
-        check_out_folder(job.out, "the cache store")
     store = ex.prepare_store(job, plan, overwrite=overwrite)
     if not ex.pending_units(store):  # loads no model, decodes nothing
         return notes + already_complete(store), 0

@@ -29,8 +29,10 @@ def command(
     Takes about the time stated in the README on a 2-core machine. Interrupt it at any point and
     run the same command again: every stage continues where it stopped.
     """
+    from pvi_pipeline.paths import check_out_folder
     from pvi_pipeline.stages.experiment import load_experiment, plan_experiment, run_plan
 
+    check_out_folder(out, "every artifact of the quickstart")
     t0 = time.perf_counter()
     cfg = load_experiment("quickstart").scaled(scale)
     plan = plan_experiment(cfg, out)

@@ -26,6 +26,8 @@ def command(
 ) -> None:
     """Compare evals: per-task success table with Wilson intervals, parameters and loss curves."""
     from pvi_pipeline.evaluation.report import build_report
+    from pvi_pipeline.paths import check_out_folder
 
+    check_out_folder(out, "the report")
     path = build_report(evals, out, baseline=baseline)
     typer.echo(f"report -> {path}")
