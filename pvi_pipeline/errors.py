@@ -84,6 +84,6 @@ def check_device(device: str, flag: str = "--device") -> str:
 def check_range(flag: str, value, lo=None, hi=None) -> None:
     """UserError naming `flag` and its range when `value` is outside [lo, hi]."""
     if (lo is not None and value < lo) or (hi is not None and value > hi):
-        lo_s = "" if lo is None else str(lo)
-        hi_s = "" if hi is None else str(hi)
-        raise UserError(f"{flag} {value} is out of range [{lo_s}, {hi_s}]")
+        lo_s = "(-∞" if lo is None else f"[{lo}"
+        hi_s = "∞)" if hi is None else f"{hi}]"
+        raise UserError(f"{flag} {value} is out of range {lo_s}, {hi_s}")
