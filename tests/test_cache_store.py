@@ -198,12 +198,13 @@ def test_streamed_writes_need_every_sample(tmp_path):
 @pytest.mark.parametrize("streamed", [True, False])
 def test_chunk_files_are_the_bytes_zarr_writes(tmp_path, streamed):
     """Large uncompressed features are written as chunk files directly (no zarr call per
-    chunk); each file must be exactly what zarr itself writes for the same array."""
+    chunk); each file must be exactly what zarr itself writes for the same array. Here the
+    chain of stores made before checksums (bytes only); with crc32c: test_cache_checksums.py."""
     import json
 
     import zarr
 
-    store, layout = _empty(tmp_path)
+    store, layout = _empty(tmp_path, checksum="none")
     unit = store.units()[0]
     arrays = synthetic_arrays(layout, unit)
     rng = np.random.default_rng(0)

@@ -79,8 +79,9 @@ def test_deleted_chunk_is_named_not_read_as_fill(tmp_path, feature):
 @pytest.mark.parametrize(("feature", "itemsize"), [("vjepa2", 2), ("vl_embs", 4)])
 def test_flipped_exponent_bit_is_named(tmp_path, feature, itemsize):
     """One flipped bit in a value's exponent byte (bf16 features, then float32) turns it into
-    1e38 or NaN: the loader stops on that sample instead of training on it."""
-    store = _store(tmp_path)
+    1e38 or NaN: the loader stops on that sample instead of training on it. In a store made
+    before chunk checksums, where only the value check sees it (crc32c: test_cache_checksums.py)."""
+    store = _store(tmp_path, checksum="none")
     path = _chunk(store, feature, 3)
     data = bytearray(path.read_bytes())
     dtype = np.uint16 if itemsize == 2 else np.uint32
@@ -94,7 +95,7 @@ def test_flipped_exponent_bit_is_named(tmp_path, feature, itemsize):
 
 
 def test_undecodable_compressed_chunk_is_named(tmp_path):
-    store = _store(tmp_path, compress=True)
+    store = _store(tmp_path, compress=True, checksum="none")  # crc32c would catch it first
     path = _chunk(store, "vjepa2", 3)
     data = bytearray(path.read_bytes())
     data[4] ^= 0xFF  # the uncompressed size in the blosc header

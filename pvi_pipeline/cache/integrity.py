@@ -1,14 +1,18 @@
-"""Checks on what is read from a cache store: chunk files that are missing, truncated or do not
-decode, and feature values no encoder gives (NaN, inf, or beyond ±VALUE_LIMIT).
+"""Checks on what is read from a cache store: chunk files that are missing, truncated, changed
+since they were written or do not decode, and feature values no encoder gives (NaN, inf, or
+beyond ±VALUE_LIMIT).
 
 Zarr reads a deleted chunk file as the fill value and, for blosc chunks, may decode a truncated
 one from whatever memory follows it; `decode_chunk` reads the file itself and checks its size,
-so both become errors that name the file. Checksums of the bytes are the cache layout's job;
-these checks catch what changes a sample's size or puts impossible numbers in it, such as a
-flipped exponent bit (which turns a value below 2 in magnitude into one above 1e8).
+so both become errors that name the file. Chunk files of stores made since checksums end with
+zarr v3's crc32c codec (4 bytes, little-endian, over the encoded bytes before them), which
+`decode_chunk` checks on every read: any changed byte fails it. Stores made before have no
+checksum; there the value check still catches what puts impossible numbers in a sample, such
+as a flipped exponent bit (which turns a value below 2 in magnitude into one above 1e8).
 
     values = decode_chunk(array, path.read_bytes())   # ValueError saying what is wrong
     rows = bad_rows(values, "bfloat16")               # indices of samples with bad numbers
+    f.write(encoded); f.write(crc32c_trailer(encoded))  # what zarr's crc32c codec appends
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ _BITS: dict[str, tuple[Any, int]] = {
 }
 
 BLOSC_HEADER = 16  # version, versionlz, flags, typesize, nbytes, blocksize, cbytes (uint32 LE)
+CRC32C_BYTES = 4  # zarr's crc32c codec: the checksum of the bytes before it, little-endian
 
 
 def bad_rows(values: np.ndarray, logical_dtype: str) -> np.ndarray:
@@ -52,40 +57,83 @@ def has_bad_values(sample: np.ndarray, logical_dtype: str) -> bool:
     return len(bad_rows(sample[None], logical_dtype)) > 0
 
 
+def codec_chain(codecs: Any) -> tuple[bool, bool]:
+    """(compressed, checksummed) of a large feature's codec chain, one of those the store writes:
+    little-endian bytes, then blosc if compressed, then crc32c if checksummed. ValueError else.
+
+    A sharded layout can keep the same per-chunk chain as its sharding codec's inner codecs."""
+    from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec
+
+    codecs = list(codecs)
+    plain = bool(codecs) and isinstance(codecs[0], BytesCodec) and codecs[0].endian.value == "little"
+    checksummed = plain and len(codecs) > 1 and isinstance(codecs[-1], Crc32cCodec)
+    rest = codecs[1 : len(codecs) - checksummed] if plain else codecs
+    compressed = plain and len(rest) == 1 and isinstance(rest[0], BloscCodec)
+    if not plain or (rest and not compressed):
+        raise ValueError(f"codecs {codecs} are not ones this store writes")
+    return compressed, checksummed
+
+
+def crc32c_trailer(encoded: Any) -> bytes:
+    """The 4 bytes zarr's crc32c codec appends to a chunk's encoded bytes (any buffer)."""
+    import google_crc32c
+
+    return google_crc32c.value(encoded).to_bytes(CRC32C_BYTES, "little")
+
+
 def decode_chunk(array: Any, data: bytes) -> np.ndarray:
     """The values of one chunk file of a zarr array (one sample of a large feature), checked.
 
-    Plain little-endian bytes and blosc chunks (the two kinds the store writes) are read here,
-    their size checked against the chunk's; ValueError says what is wrong."""
-    from zarr.codecs import BloscCodec, BytesCodec
-
+    Checks, in order: the file's size (a chunk's bytes, or what its blosc header announces,
+    plus the checksum), the crc32c checksum where the chain has one, then blosc's decoding.
+    ValueError says what is wrong. The values are a read-only view of `data` (no copy)."""
     shape = tuple(array.chunks)
     dtype = np.dtype(array.dtype).newbyteorder("<")
     expected = int(np.prod(shape)) * dtype.itemsize
-    codecs = array.metadata.codecs
-    plain = codecs and isinstance(codecs[0], BytesCodec) and codecs[0].endian.value == "little"
-    if plain and len(codecs) == 2 and isinstance(codecs[1], BloscCodec):
-        data = _unblosc(data, expected)
-    elif not (plain and len(codecs) == 1):
-        raise ValueError(f"codecs {codecs} are not ones this store writes")
-    if len(data) != expected:
-        raise ValueError(f"is truncated or padded: {len(data)} bytes, a chunk has {expected}")
-    return np.frombuffer(data, dtype=dtype).reshape(shape)
+    compressed, checksummed = codec_chain(array.metadata.codecs)
+    trailer = CRC32C_BYTES if checksummed else 0
+    encoded = memoryview(data)[: max(0, len(data) - trailer)]
+    if compressed:
+        _check_blosc_size(encoded, len(data), trailer)
+    elif len(data) != expected + trailer:
+        raise ValueError(f"is truncated or padded: {len(data)} bytes, a chunk file has {expected + trailer}")
+    if checksummed:
+        _check_crc32c(encoded, data[-trailer:])
+    if compressed:
+        encoded = memoryview(_unblosc(encoded, expected))
+    return np.frombuffer(encoded, dtype=dtype).reshape(shape)
 
 
-def _unblosc(data: bytes, expected: int) -> bytes:
-    """Blosc-decompress one chunk after checking that the file holds all its header announces
-    (blosc would read past a truncated buffer)."""
+def _check_crc32c(encoded: memoryview, stored: bytes) -> None:
+    computed = crc32c_trailer(encoded)
+    if computed != stored:
+        raise ValueError(
+            f"fails its crc32c checksum (stored {stored.hex()}, computed {computed.hex()}): "
+            "its bytes changed after they were written"
+        )
+
+
+def _check_blosc_size(encoded: memoryview, file_size: int, trailer: int) -> None:
+    """The file holds all its blosc header announces, and no more (blosc would read past a
+    truncated buffer)."""
+    if len(encoded) < BLOSC_HEADER:
+        raise ValueError(f"is truncated: {file_size} bytes, shorter than a blosc header")
+    _nbytes, _blocksize, cbytes = struct.unpack_from("<III", encoded, 4)
+    if cbytes + trailer != file_size:
+        raise ValueError(
+            f"is truncated or padded: {file_size} bytes, its blosc header says {cbytes}"
+            + (f" (+{trailer} of checksum)" if trailer else "")
+        )
+
+
+def _unblosc(encoded: memoryview, expected: int) -> bytes:
+    """Blosc-decompress one chunk whose size `_check_blosc_size` has checked."""
     import numcodecs.blosc
 
-    if len(data) < BLOSC_HEADER:
-        raise ValueError(f"is truncated: {len(data)} bytes, shorter than a blosc header")
-    nbytes, _blocksize, cbytes = struct.unpack_from("<III", data, 4)
-    if cbytes != len(data):
-        raise ValueError(f"is truncated or padded: {len(data)} bytes, its blosc header says {cbytes}")
+    nbytes = struct.unpack_from("<I", encoded, 4)[0]
     if nbytes != expected:
         raise ValueError(f"does not decode: its blosc header says {nbytes} bytes, a chunk has {expected}")
     try:
-        return numcodecs.blosc.decompress(data)
+        return numcodecs.blosc.decompress(encoded)
     except RuntimeError as err:
         raise ValueError(f"does not decode ({err})") from err

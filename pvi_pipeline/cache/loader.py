@@ -7,10 +7,11 @@ Reading strategy (reference zarr_cache_bench.md §6.4):
 - the large features (encoder tokens, VLM embeddings) are read one sample per call (one chunk
   file each) by a pool of `num_workers` threads, `prefetch` batches ahead.
 Every read is checked (`CacheStore.read_sample` / `read_unit`, cache/integrity.py): a missing,
-truncated or undecodable chunk file, NaN / inf / absurd values, or index arrays that disagree
-with the done markers stop with a UserError naming the cache, file, unit, episode and sample.
-The value check runs on the reader threads, one integer pass per sample (a tiny training step:
-19.1 vs 19.0 steps/s with and without it).
+truncated or undecodable chunk file, one that fails its crc32c checksum, NaN / inf / absurd
+values, or index arrays that disagree with the done markers stop with a UserError naming the
+cache, file, unit, episode and sample. The checks run on the reader threads: the value check is
+one integer pass per sample (a tiny training step: 19.1 vs 19.0 steps/s with and without it),
+the checksum 3.3 ms per 19.5 MB paper-size sample (+15 % on `read_sample`; docs/cache_format.md).
 
 Order: the stream is a pure function of (seed, position). Global stream position `p` is drawn
 from cache `c(p)` (per-block seeded choice by the mixture weights); it is the `q`-th draw from

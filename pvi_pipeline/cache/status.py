@@ -1,14 +1,22 @@
 """`store_status(path)`: done / claimed / failed / pending units, bytes and ETA of a store
-(what `pvi-pipeline status STORE` prints), and `plan_text` for `extract --dry-run`."""
+(what `pvi-pipeline status STORE` prints), `verify_store` (`status STORE --verify`), and
+`plan_text` for `extract --dry-run`."""
 
 from __future__ import annotations
 
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from pvi_pipeline.cache.store import CacheStore
+from pvi_pipeline.cache.store import CacheStore, CorruptChunk
+from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas.cache import CacheLayout, UnitSpec
+
+# Reader threads of `status --verify`: reads, crc32c and the value check release the GIL.
+VERIFY_THREADS = min(4, os.cpu_count() or 1)
+# Damaged units whose done markers the error lists by path; beyond, it says which file to delete.
+LISTED_MARKERS = 3
 
 
 def _bytes_on_disk(path: Path) -> int:
@@ -64,6 +72,7 @@ def store_status(path: str | os.PathLike) -> str:
         f"(of {len(units)}){f'; {len(stale)} stale leases' if stale else ''}",
         f"samples: {samples_done} / {samples_all} committed; {human_bytes(disk)} on disk"
         + (f" ({human_bytes(disk / samples_done)} per sample)" if samples_done else ""),
+        checksum_line(store.layout),
     ]
     times = sorted(done[u].get("committed_at", 0) for u in committed)
     left = len(units) - len(committed) - len(bad)  # failed units wait for a re-run
@@ -80,6 +89,60 @@ def store_status(path: str | os.PathLike) -> str:
         info = claimed[u]
         lines.append(f"  claimed {u}: {info['host']} pid {info['pid']}, renewed {info['age_s']:.0f} s ago")
     return "\n".join(lines)
+
+
+def checksum_line(layout: CacheLayout) -> str:
+    """What guards the large-feature chunk files of a store made with `layout`."""
+    if layout.checksum == "crc32c":
+        return "chunk checksums: crc32c on every large-feature chunk, checked on every read"
+    return (
+        "chunk checksums: none (a store made before them): sizes and values are checked on read, "
+        "a flipped byte that leaves a plausible value is not"
+    )
+
+
+def verify_store(
+    path: str | os.PathLike, *, progress: bool = True, threads: int = VERIFY_THREADS
+) -> tuple[str, UserError | None]:
+    """Read and check every chunk file of every committed unit (`CacheStore.verify_unit`).
+
+    Returns the report (one line per damaged file, naming unit, episode, sample and file) and,
+    if any file is damaged, the one-line UserError to exit with. Units still being written are
+    left out. Reads only: nothing in the store is written, moved or removed."""
+    store = CacheStore.open(path)
+    units = [u for u in store.units() if store.is_committed(u.id)]
+    found: list[CorruptChunk] = []
+    with _verify_bar(sum(u.num_samples for u in units), progress) as bar, ThreadPoolExecutor(threads) as pool:
+        for unit, damaged in zip(units, pool.map(lambda u: store.verify_unit(u.id), units), strict=True):
+            found += damaged
+            bar.update(unit.num_samples)
+            bar.set_postfix(damaged=len(found), refresh=False)
+    large = sum(f.large for f in store.layout.features.values())
+    files = sum(large * u.num_samples + len(store.layout.features) - large for u in units)
+    read = f"{len(units)} committed units, {files} chunk and shard files read"
+    if not found:
+        checked = "crc32c checksums, sizes, values" if store.layout.checksum == "crc32c" else "sizes, values"
+        return f"verified {store.path}: {read}, all intact ({checked})", None
+    bad = list(dict.fromkeys(err.unit for err in found))
+    report = "\n".join([f"verify {store.path}: {read}"] + [f"  damaged: {err.where}" for err in found])
+    advice = (
+        store.redo_advice(bad)
+        if len(bad) <= LISTED_MARKERS
+        else f"to extract them again, delete {store.ledger.done_path('<unit>')} of each unit above "
+        "and re-run the same `pvi-pipeline extract`"
+    )
+    named = ", ".join(bad[:8]) + (f" and {len(bad) - 8} more" if len(bad) > 8 else "")
+    error = UserError(
+        f"{store.path}: {len(found)} damaged file(s) in {len(bad)} of {len(units)} committed units "
+        f"({named}; each listed above); {advice}"
+    )
+    return report, error
+
+
+def _verify_bar(total: int, progress: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="sample", desc="verify", dynamic_ncols=True, disable=not progress)
 
 
 def plan_text(layout: CacheLayout, units: list[UnitSpec], samples_per_s: float = 100.0) -> str:
@@ -102,6 +165,7 @@ def plan_text(layout: CacheLayout, units: list[UnitSpec], samples_per_s: float =
         f"total: {human_bytes(per * n)} uncompressed"
         + (" (blosc-zstd1 saves ~1.2x fp16 / ~1.4-1.8x bf16)" if layout.compress else ""),
         f"a trainer reading {samples_per_s:.0f} samples/s needs {human_bytes(per * samples_per_s)}/s of random reads",
+        checksum_line(layout) + (" (4 B per chunk file)" if layout.checksum == "crc32c" else ""),
         "shrink options: --anchor-stride K divides samples by K; --pool P divides spatial tokens by P^2;"
         " --last-tubelet-only keeps 1 of T/2 V-JEPA2 time slots",
     ]

@@ -13,6 +13,9 @@ temporary sibling folder and renames it into place, so concurrent creators canno
 (zarr's own creation is check-then-write; reference zarr_cache_bench.md §4.5). Workers only add
 their own `ep_<unit>` arrays, each written in a temp folder, synced once per unit and renamed: two workers never
 write the same file, and a reader never sees half a unit.
+
+Large-feature chunks end with zarr's crc32c codec (layout "checksum": "crc32c"; stores made before
+have "none"), checked on every read and by `verify_unit` (`status --verify`).
 """
 
 from __future__ import annotations
@@ -29,8 +32,8 @@ from typing import Any
 import numpy as np
 
 from pvi_pipeline.atomic import replacing
-from pvi_pipeline.cache.integrity import VALUE_LIMIT, bad_rows, decode_chunk
-from pvi_pipeline.cache.ledger import LEDGER_DIR, Lease, Ledger
+from pvi_pipeline.cache.integrity import VALUE_LIMIT, bad_rows, codec_chain, crc32c_trailer, decode_chunk
+from pvi_pipeline.cache.ledger import LEDGER_DIR, Lease, Ledger, read_json
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas.cache import ENV_STATE_FEATURE, SCHEMA_VERSION, CacheLayout, FeatureSpec, UnitSpec
 
@@ -40,6 +43,15 @@ BF16_NAN_BITS = 0x7FC0
 
 class LeaseLost(RuntimeError):
     """Another worker took over this unit's lease: this worker must not commit it."""
+
+
+class CorruptChunk(UserError):
+    """A damaged file of a committed unit (`CacheStore.corrupt`). `where`: the unit, its episode,
+    the samples and the file with what is wrong, without the advice (for lists of them)."""
+
+    def __init__(self, message: str, unit: str, where: str):
+        super().__init__(message)
+        self.unit, self.where = unit, where
 
 
 def array_name(unit: str) -> str:
@@ -78,8 +90,7 @@ class CacheStore:
     def __init__(self, path: Path, attrs: dict[str, Any], lease_timeout_s: float = 600.0):
         self.path = Path(path)
         self.attrs = attrs
-        layout_keys = set(CacheLayout.model_fields)
-        self.layout = CacheLayout.model_validate({k: v for k, v in attrs.items() if k in layout_keys})
+        self.layout = CacheLayout.from_attrs(attrs)
         self.fingerprint: str = attrs["fingerprint"]
         self.stats: dict[str, dict[str, list[float]]] = attrs["stats"]
         self.ledger = Ledger(self.path, timeout_s=lease_timeout_s)
@@ -150,7 +161,11 @@ class CacheStore:
         return cls(path, attrs, lease_timeout_s)
 
     def check_layout(self, layout: CacheLayout) -> None:
-        """UserError naming what differs when `layout` (these settings) is not the store's."""
+        """UserError naming what differs when `layout` (these settings) is not the store's.
+
+        The chunk checksum is the store's own: a re-run continues a store in the codec chain it
+        was made with (a store made before checksums gets none), so it is not compared."""
+        layout = layout.model_copy(update={"checksum": self.layout.checksum})
         if self.fingerprint in (layout.fingerprint(), layout.fingerprint(with_roots=True)):
             return
         diffs = _differences(self.layout.identity_dict(), layout.identity_dict())
@@ -260,7 +275,7 @@ class CacheStore:
             problem = f"holds NaN, inf or values beyond +-{VALUE_LIMIT:g} (no encoder gives them)"
             raise self.corrupt(unit, (row, row + 1), path, problem)
 
-    def corrupt(self, unit: str, rows: tuple[int, int] | None, path: Path, problem: str) -> UserError:
+    def corrupt(self, unit: str, rows: tuple[int, int] | None, path: Path, problem: str) -> CorruptChunk:
         """The error for a damaged file of a committed unit: the store, the unit, its episode and
         dataset, the samples (rows [lo, hi) of the unit) and file, and how to extract it again."""
         spec = next((u for u in self.units() if u.id == unit), None)
@@ -275,10 +290,59 @@ class CacheStore:
             path = path.relative_to(self.path)
         except ValueError:
             pass
-        return UserError(
-            f"{self.path}: {where}: {path} {problem}; to extract this unit again, delete "
-            f"{self.ledger.done_path(unit)} and re-run the same `pvi-pipeline extract`"
+        where = f"{where}: {path} {problem}"
+        return CorruptChunk(f"{self.path}: {where}; {self.redo_advice([unit])}", unit, where)
+
+    def redo_advice(self, units: list[str]) -> str:
+        """How to extract damaged units again: delete their done markers, re-run extract."""
+        markers = " ".join(str(self.ledger.done_path(u)) for u in units)
+        one = len(units) == 1
+        return (
+            f"to extract {'this unit' if one else 'these units'} again, delete {markers} "
+            "and re-run the same `pvi-pipeline extract`"
         )
+
+    def verify_unit(self, unit: str) -> list[CorruptChunk]:
+        """Read and check every chunk file of one committed unit: each large feature's chunks
+        (size, checksum, values), each small feature through zarr (its shard, values) and the
+        index arrays against the done marker. One CorruptChunk per damaged file; [] if intact.
+        Reads only: nothing is written or removed."""
+        found: list[CorruptChunk] = []
+        for name, spec in self.layout.features.items():
+            try:
+                array = self.open_array(name, unit)
+                if not spec.large:
+                    self._check_marker(name, unit, self._read_array(name, unit))
+                    continue
+            except CorruptChunk as err:
+                found.append(err)
+                continue
+            for coords in _chunk_coords(array):
+                try:
+                    self._read_chunk(name, unit, array, coords)
+                except CorruptChunk as err:
+                    found.append(err)
+        return found
+
+    def _check_marker(self, feature: str, unit: str, values: np.ndarray) -> None:
+        """An index array (episode, frame, task) must say what the unit's done marker says (the
+        loader checks the same against the manifest): their bytes have no checksum."""
+        if feature not in ("episode_index", "frame_index", "task_index"):
+            return
+        try:
+            said = read_json(self.ledger.done_path(unit))[feature]  # episode_index: one number
+        except (OSError, ValueError, KeyError) as err:
+            problem = f"cannot be read ({type(err).__name__}: {err})"
+            raise self.corrupt(unit, None, self.ledger.done_path(unit), problem) from None
+        want = np.broadcast_to(np.asarray(said, dtype=np.int64), np.shape(said) or values.shape)
+        path = self.path / feature / array_name(unit)
+        if want.shape != values.shape:
+            raise self.corrupt(unit, None, path, f"holds {len(values)} samples, its done marker {len(want)}")
+        wrong = np.flatnonzero(values != want)
+        if len(wrong):
+            row = int(wrong[0])
+            problem = f"says {feature} {int(values[row])}, the unit's done marker says {int(want[row])}"
+            raise self.corrupt(unit, (row, row + 1), path, problem)
 
     def manifest(self):
         """pyarrow.Table of committed samples: unit, dataset_index, episode_index, frame_index,
@@ -391,11 +455,9 @@ class UnitWriter:
     def _array(self, name: str):
         if name not in self._arrays:
             import zarr
-            from zarr.codecs import BloscCodec
 
             spec = self.store.layout.features[name]
             shape = (self.unit.num_samples, *spec.shape)
-            compress = self.store.layout.compress and spec.large
             tmp = self.store.path / name / f".tmp-{array_name(self.unit.id)}-{uuid.uuid4().hex[:12]}"
             self.tmps[name] = tmp
             self._arrays[name] = zarr.create_array(
@@ -406,11 +468,7 @@ class UnitWriter:
                 shards=None if spec.large else shape,
                 dtype=spec.dtype,
                 fill_value=_fill_value(spec.dtype),
-                compressors=[
-                    BloscCodec(cname="zstd", clevel=1, shuffle="shuffle", typesize=2, blocksize=1 << 20)
-                ]
-                if compress
-                else None,
+                compressors=_compressors(self.store.layout, spec) or None,
                 chunk_key_encoding={"name": "default", "separator": "."},
                 attributes={"logical_dtype": spec.logical_dtype, "unit": self.unit.id},
                 config={"write_empty_chunks": True},
@@ -437,14 +495,15 @@ class UnitWriter:
 
     def _store(self, name: str, lo: int, data: np.ndarray) -> None:
         array = self._array(name)
-        if self.store.layout.features[name].large and _plain_bytes(array):
+        if self.store.layout.features[name].large and _uncompressed(array):
             self._write_chunk_files(name, array, lo, data)
         else:
             array[lo : lo + len(data)] = data
 
     def _write_chunk_files(self, name: str, array: Any, lo: int, data: np.ndarray) -> None:
-        """Each sample's chunk file written directly: the bytes zarr writes for a chunk with only
-        the little-endian bytes codec (tests/test_cache_store.py compares the files). Zarr's own
+        """Each sample's chunk file written directly: the bytes zarr writes for a chunk with the
+        little-endian bytes codec and, where the chain has it, the crc32c codec (its 4 bytes
+        after the sample's; tests/test_cache_store.py compares the files). Zarr's own
         write runs about 1 ms of Python per chunk (event loop, `to_thread`, temp + rename), and
         Python on the I/O thread holds the GIL the encoder thread needs between torch ops.
         No per-file atomicity is needed: the whole folder is published by one rename."""
@@ -452,9 +511,12 @@ class UnitWriter:
         zeros = (0,) * (data.ndim - 1)
         encode_key = array.metadata.chunk_key_encoding.encode_chunk_key
         folder = self.tmps[name]
+        checksummed = codec_chain(array.metadata.codecs)[1]
         for i, sample in enumerate(data, start=lo):
             with open(folder / encode_key((i, *zeros)), "wb") as f:
                 f.write(sample.data)
+                if checksummed:
+                    f.write(crc32c_trailer(sample.data))
 
     def abort(self) -> None:
         for tmp in self.tmps.values():
@@ -532,12 +594,27 @@ def _rows_of(array: Any, coords: tuple[int, ...]) -> tuple[int, int]:
     return coords[0] * step, min(array.shape[0], (coords[0] + 1) * step)
 
 
-def _plain_bytes(array: Any) -> bool:
-    """True when a chunk file is exactly the chunk's little-endian bytes (no compressor, no filter)."""
-    from zarr.codecs import BytesCodec
+def _compressors(layout: CacheLayout, spec: FeatureSpec) -> list[Any]:
+    """The bytes-to-bytes codecs of a feature's chunks: for large features blosc with
+    `--compress`, then crc32c where the store has checksums (last, over the bytes as stored:
+    zarr checks it before it decodes). Small features have none (their shard index has its own)."""
+    from zarr.codecs import BloscCodec, Crc32cCodec
 
-    codecs = array.metadata.codecs
-    return len(codecs) == 1 and isinstance(codecs[0], BytesCodec) and codecs[0].endian.value == "little"
+    codecs: list[Any] = []
+    if spec.large and layout.compress:
+        codecs.append(BloscCodec(cname="zstd", clevel=1, shuffle="shuffle", typesize=2, blocksize=1 << 20))
+    if spec.large and layout.checksum == "crc32c":
+        codecs.append(Crc32cCodec())
+    return codecs
+
+
+def _uncompressed(array: Any) -> bool:
+    """True when a chunk file is the chunk's little-endian bytes, with or without the crc32c
+    codec's 4 bytes after them (no compressor, no filter)."""
+    try:
+        return not codec_chain(array.metadata.codecs)[0]
+    except ValueError:  # a chain the direct writer does not know: zarr writes it
+        return False
 
 
 def _write_manifest(root: Path, markers: list[dict[str, Any]]):

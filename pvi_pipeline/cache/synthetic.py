@@ -8,7 +8,14 @@ from pathlib import Path
 import numpy as np
 
 from pvi_pipeline.cache.store import CacheStore, feature_spec_for
-from pvi_pipeline.schemas.cache import ENV_STATE_FEATURE, CacheLayout, DatasetRef, UnitSpec
+from pvi_pipeline.schemas.cache import (
+    ENV_STATE_FEATURE,
+    NEW_STORE_CHECKSUM,
+    CacheLayout,
+    Checksum,
+    DatasetRef,
+    UnitSpec,
+)
 from pvi_pipeline.schemas.keys import ACTION_DIM, ACTION_HORIZON, STATE_DIM
 
 
@@ -19,9 +26,11 @@ def synthetic_layout(
     identity: str = "synthetic",
     compress: bool = False,
     env_state_dim: int = 0,
+    checksum: Checksum = NEW_STORE_CHECKSUM,
 ) -> CacheLayout:
     """aux: encoder name -> ((N, d_E), logical dtype); vlm: ((S, D), logical dtype);
-    env_state_dim > 0 adds the optional `environment_state` [E] array."""
+    env_state_dim > 0 adds the optional `environment_state` [E] array; checksum "none": the
+    codec chain of stores made before chunk checksums."""
     aux = aux if aux is not None else {"vjepa2": ((12, 8), "bfloat16")}
     features = {n: feature_spec_for(n, shape, dt, "encoder") for n, (shape, dt) in aux.items()}
     (s, d), vdt = vlm
@@ -49,6 +58,7 @@ def synthetic_layout(
         vlm={"name": "vlm", "identity": "synthetic-vlm"},
         window={"num_frames": 2, "sample_fps": 4.0, "action_horizon": ACTION_HORIZON},
         compress=compress,
+        checksum=checksum,
         features=features,
     )
 

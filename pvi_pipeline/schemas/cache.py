@@ -3,7 +3,7 @@
 A `CacheLayout` is written into the root attributes of `cache.zarr/` by the coordinator, once,
 before any worker starts; workers and readers only read it. The fingerprint hashes everything
 that decides the bytes of a sample (datasets, encoder and VLM specs, window spec, anchor stride,
-shrink options, stored dtypes and codec), so a re-run with other settings is refused instead of
+shrink options, stored dtypes and codecs), so a re-run with other settings is refused instead of
 mixing two kinds of sample in one store. See `docs/cache_format.md`.
 """
 
@@ -17,6 +17,12 @@ from pydantic import BaseModel, ConfigDict, Field
 
 # Bump when the on-disk layout changes in a way old readers cannot read.
 SCHEMA_VERSION = 1
+
+# Checksum of each large-feature chunk file: "crc32c" (zarr v3's crc32c codec, the last codec of
+# the chain) for new stores; "none" for stores made before checksums, whose root attributes have
+# no "checksum" key. Both read with this version: the codec chain of each array says which it is.
+Checksum = Literal["none", "crc32c"]
+NEW_STORE_CHECKSUM: Checksum = "crc32c"
 
 
 # Names of the small per-sample arrays every store has (besides encoder and VLM features).
@@ -108,7 +114,15 @@ class CacheLayout(_Strict):
     window: dict[str, Any] = Field(description="WindowSpec as a dict")
     shrink: ShrinkOptions = ShrinkOptions()
     compress: bool = False
+    checksum: Checksum = Field(NEW_STORE_CHECKSUM, description="checksum codec of the large features")
     features: dict[str, FeatureSpec]
+
+    @classmethod
+    def from_attrs(cls, attrs: dict[str, Any]) -> CacheLayout:
+        """The layout in a store's root attributes (which also hold fingerprint and stats). A store
+        made before chunk checksums has no "checksum" attribute: its chunks carry none."""
+        fields = {k: v for k, v in attrs.items() if k in cls.model_fields}
+        return cls.model_validate({"checksum": "none"} | fields)
 
     def fingerprint(self, with_roots: bool = False) -> str:
         """sha256 (first 16 hex digits) of the canonical JSON of the layout, paths left out.
@@ -123,8 +137,11 @@ class CacheLayout(_Strict):
         return hashlib.sha256(blob).hexdigest()[:16]
 
     def identity_dict(self, with_roots: bool = False) -> dict[str, Any]:
-        """The layout as the fingerprint sees it (location fields dropped)."""
+        """The layout as the fingerprint sees it (location fields dropped; "checksum" only where
+        there is one, so stores made before checksums keep their fingerprint)."""
         d = self.model_dump(mode="json")
+        if d["checksum"] == "none":
+            d.pop("checksum")
         for spec in [*d["encoders"].values(), d["vlm"]]:
             spec.pop("checkpoint", None)
         if not with_roots:
