@@ -598,7 +598,6 @@ class Campaign:
             self.record("train-sigterm", index=i, kill=kill, exit_75=exit_ok, rerun=rerun, identical=same,
                         ok=exit_ok and same, detail=detail, wall_s=round(time.perf_counter() - start, 2))  # fmt: skip
 
-
     # --- corruption: the stage after the damage must refuse it, by name ----------------------
 
     def corrupt_case(
@@ -680,6 +679,7 @@ class Campaign:
             return ck.model_file, [str(ck.path.relative_to(run.parent)), "model.safetensors"]
 
         for mode in CORRUPTIONS:
+
             def eval_argv(run: Path, mode=mode) -> list[str]:
                 argv = self.eval_argv(self.out / "corrupt-weights" / f"eval-{mode}")
                 argv[argv.index("--run") + 1] = str(run)

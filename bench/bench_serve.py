@@ -33,7 +33,14 @@ sys.path.insert(0, str(Path(__file__).parent))
 def start_server(run: Path, device: str, threads: int, action_steps: int) -> tuple[subprocess.Popen, str]:
     """`pvi-pipeline serve --port 0` in its own process; (process, URL) once it listens."""
     cmd = [sys.executable, "-m", "pvi_pipeline", "serve", "--run", str(run), "--port", "0"]
-    cmd += ["--device", device, "--action-steps", str(action_steps), "--temporal-ensemble", "off"]  # chunks as predicted
+    cmd += [
+        "--device",
+        device,
+        "--action-steps",
+        str(action_steps),
+        "--temporal-ensemble",
+        "off",
+    ]  # chunks as predicted
     env = {**os.environ, "OMP_NUM_THREADS": str(threads), "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
     for line in proc.stdout:

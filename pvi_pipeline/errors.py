@@ -72,7 +72,9 @@ def check_device(device: str, flag: str = "--device") -> str:
             raise UserError(f"{flag} {name}: CUDA is not available on this machine (use {flag} cpu)")
         count = torch.cuda.device_count()
         if parsed.index is not None and parsed.index >= count:
-            raise UserError(f"{flag} {name}: this machine has {count} CUDA device(s), cuda:0..cuda:{count - 1}")
+            raise UserError(
+                f"{flag} {name}: this machine has {count} CUDA device(s), cuda:0..cuda:{count - 1}"
+            )
     elif parsed.type == "mps":
         if not (hasattr(torch.backends, "mps") and torch.backends.mps.is_available()):
             raise UserError(f"{flag} {name}: MPS is not available on this machine (use {flag} cpu)")

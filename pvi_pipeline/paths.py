@@ -32,4 +32,6 @@ def check_out_folder(
         try:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as err:
-            raise UserError(f"{flag} {out}: cannot create the folder ({err.strerror}); choose another {flag}") from None
+            raise UserError(
+                f"{flag} {out}: cannot create the folder ({err.strerror}); choose another {flag}"
+            ) from None

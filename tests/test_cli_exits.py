@@ -42,9 +42,17 @@ def _app_raising(exc: BaseException) -> typer.Typer:
         (UserError("data/x.parquet: episode 3, field action: NaN"), USER_ERROR_EXIT_CODE, "error: data/x"),
         (PartialFailure("2 of 12 rollouts aborted"), FAILED_EXIT_CODE, "failed: 2 of 12"),
         (Preempted("saved step 40; re-run with --resume"), PREEMPTED_EXIT_CODE, "pre-empted: saved"),
-        (PermissionError(errno.EACCES, "Permission denied", "runs/ro"), USER_ERROR_EXIT_CODE, "error: runs/ro"),
+        (
+            PermissionError(errno.EACCES, "Permission denied", "runs/ro"),
+            USER_ERROR_EXIT_CODE,
+            "error: runs/ro",
+        ),
         (OSError(errno.ENOSPC, "No space left on device", "runs/a"), USER_ERROR_EXIT_CODE, "error: runs/a"),
-        (NotADirectoryError(errno.ENOTDIR, "Not a directory", "out/file"), USER_ERROR_EXIT_CODE, "error: out/"),
+        (
+            NotADirectoryError(errno.ENOTDIR, "Not a directory", "out/file"),
+            USER_ERROR_EXIT_CODE,
+            "error: out/",
+        ),
     ],
 )
 def test_user_facing_errors_are_one_line(monkeypatch, capsys, exc, code, prefix):
@@ -82,7 +90,9 @@ def test_help_fits_100_columns():
     for stage in [name for name, _ in cli.COMMANDS]:
         out = subprocess.run(
             [sys.executable, "-m", "pvi_pipeline", stage, "--help"],
-            capture_output=True, text=True, env={"COLUMNS": "200", "PATH": "", "MUJOCO_GL": "egl"},
+            capture_output=True,
+            text=True,
+            env={"COLUMNS": "200", "PATH": "", "MUJOCO_GL": "egl"},
         )
         assert out.returncode == 0, (stage, out.stderr)
         wide = [line for line in out.stdout.splitlines() if len(line) > 100]

@@ -44,7 +44,9 @@ def test_long_recipe_studies_share_the_base_and_the_headline_run():
     """§4's long-recipe tables name these folders under the docs' `--out /work/exp3` (folder
     keys include the output root); the window study re-trains the same ones. Planning only:
     nothing is written there."""
-    plans = [_docs_plan(name) for name in ("cue-longbase-ft6000", "cue-longbase-frames", "cue-longbase-ft12000")]
+    plans = [
+        _docs_plan(name) for name in ("cue-longbase-ft6000", "cue-longbase-frames", "cue-longbase-ft12000")
+    ]
     bases = [_base_runs(p) for p in plans]
     assert bases[0] == bases[1] == bases[2] == {"base-a2d530cafc"}
     headline = [plans[0].evals["pvi-vjepa2-pos"], plans[1].evals["pvi-vjepa2-8f-pos"]]

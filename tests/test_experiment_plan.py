@@ -148,14 +148,20 @@ def test_base_head_settings_reach_the_base_train_only(tmp_path: Path):
     from pvi_pipeline.schemas.experiment import ExperimentConfig
 
     quick = load_experiment("quickstart")
-    assert quick.base.key_settings().keys().isdisjoint({"vl_positions", "estimate_env_state", "env_estimator"})
-    base = quick.base.model_copy(update={"vl_positions": True, "estimate_env_state": True, "env_estimator": "flat"})
+    assert (
+        quick.base.key_settings().keys().isdisjoint({"vl_positions", "estimate_env_state", "env_estimator"})
+    )
+    base = quick.base.model_copy(
+        update={"vl_positions": True, "estimate_env_state": True, "env_estimator": "flat"}
+    )
     plan = plan_experiment(quick.model_copy(update={"base": base}), tmp_path)
     trains = [s for s in plan.steps if s.argv[0] == "train"]
     bases = [s for s in trains if s.argv[s.argv.index("--method") + 1] == "base"]
     assert bases and all("--vl-positions" in s.argv and "--estimate-env-state" in s.argv for s in bases)
     assert all(s.argv[s.argv.index("--env-estimator") + 1] == "flat" for s in bases)
-    assert not any("--vl-positions" in s.argv or "--env-estimator" in s.argv for s in trains if s not in bases)
+    assert not any(
+        "--vl-positions" in s.argv or "--env-estimator" in s.argv for s in trains if s not in bases
+    )
     assert base.key() != quick.base.key()
     bad = quick.model_dump() | {"finetune": quick.finetune.model_dump() | {"vl_positions": True}}
     with pytest.raises(ValueError, match="finetune.vl_positions: it shapes the base run's head"):

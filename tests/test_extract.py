@@ -507,9 +507,7 @@ def test_extract_stats_leave_out_an_episode_whose_file_changed(tmp_path):
     import pyarrow.parquet as pq
 
     from pvi_pipeline.cache.extraction import dataset_stats
-    from pvi_pipeline.data.lerobot import load_episode
-
-    from pvi_pipeline.data.lerobot import open_dataset
+    from pvi_pipeline.data.lerobot import load_episode, open_dataset
 
     ds = make_dataset(tmp_path / "ds", episodes=3, length=8, packed=False)
     clean = dataset_stats([open_dataset(ds)])

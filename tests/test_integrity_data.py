@@ -561,4 +561,3 @@ def test_a_refused_demos_run_changes_nothing(tmp_path, capsys):
         assert cli.run(_demos_args(out, 3, "--max-attempts", "7")) == 2
         assert "another LeRobotWriter" in capsys.readouterr().err
         assert _snapshot(out) == before
-

@@ -213,15 +213,24 @@ def test_flat_estimator_run_records_its_readout_and_needs_positions(lowdim, tmp_
     from pvi_pipeline.training.run import read_record
 
     _, cache, _ = lowdim
-    run = _train(cache, tmp_path / "flat", estimate_env_state=True, vl_positions=True, env_estimator="flat",
-                 steps=1, checkpoint_every=1)
+    run = _train(
+        cache,
+        tmp_path / "flat",
+        estimate_env_state=True,
+        vl_positions=True,
+        env_estimator="flat",
+        steps=1,
+        checkpoint_every=1,
+    )
     head = read_record(run).head
     assert head["env_estimator"] == "flat" and head["env_state_estimate"] == 3 and head["vl_positions"] > 0
     estimator = RunPolicy.from_run(run, action_steps=4, sample_steps=2).policy.env_estimator
     assert isinstance(estimator, FlatEnvStateEstimator) and estimator.positions == head["vl_positions"]
     for flags in ({"estimate_env_state": True}, {"vl_positions": True}):
         with pytest.raises(ValueError, match="needs --estimate-env-state and --vl-positions"):
-            TrainConfig(caches=[str(cache)], method="base", out=str(tmp_path / "x"), env_estimator="flat", **flags)
+            TrainConfig(
+                caches=[str(cache)], method="base", out=str(tmp_path / "x"), env_estimator="flat", **flags
+            )
 
 
 def test_dataset_without_env_state_trains_vision_only_and_env_state_is_refused(tmp_path):

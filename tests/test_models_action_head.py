@@ -242,7 +242,9 @@ def test_flat_env_estimator_reads_each_token_in_its_position_slot():
     assert not torch.allclose(moved, unpadded)  # a token's slot, not only its value, is read
     # it is one linear map of the slots: zero tokens read as its bias
     with torch.no_grad():
-        torch.testing.assert_close(head.env_estimator(torch.zeros(1, 8, 64), None)[0], head.env_estimator.linear.bias)
+        torch.testing.assert_close(
+            head.env_estimator(torch.zeros(1, 8, 64), None)[0], head.env_estimator.linear.bias
+        )
     env = torch.randn(2, 3, generator=torch.Generator().manual_seed(5))
     loss, metrics = head.train().loss({**batch, "environment_state": env})
     loss.backward()

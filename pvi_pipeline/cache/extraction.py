@@ -304,7 +304,9 @@ def dataset_stats(infos: list[Any], env_state: bool = False) -> dict[str, dict[s
                             parts[k].append(v)
     if not parts[OBS_STATE]:
         why = f"; e.g. {'; '.join(left_out[:2])}" if left_out else ""
-        raise UserError(f"extract: no episode with finite state/action in {[str(i.root) for i in infos]}{why}")
+        raise UserError(
+            f"extract: no episode with finite state/action in {[str(i.root) for i in infos]}{why}"
+        )
     names = {OBS_STATE: "state", ACTION: "action", OBS_ENV_STATE: ENV_STATE_FEATURE}
     return {names[k]: compute_stats(np.concatenate(v)) for k, v in parts.items()}
 

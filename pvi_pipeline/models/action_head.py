@@ -78,7 +78,9 @@ class FlowMatchingActionHead(nn.Module):
             self.vlln = nn.Identity()
             self.vl_self_attention = nn.Identity()
         if cfg.env_state_estimate and cfg.env_estimator == "flat":
-            self.env_estimator = FlatEnvStateEstimator(cfg.backbone_embedding_dim, cfg.env_state_estimate, cfg.vl_positions)
+            self.env_estimator = FlatEnvStateEstimator(
+                cfg.backbone_embedding_dim, cfg.env_state_estimate, cfg.vl_positions
+            )
         elif cfg.env_state_estimate:
             self.env_estimator = EnvStateEstimator(cfg.backbone_embedding_dim, cfg.env_state_estimate)
         if cfg.vl_positions:

@@ -118,9 +118,13 @@ class ActionHeadConfig:
                 f"= {self.max_state_dim}]: the environment state shares the padded state vector"
             )
         if self.env_estimator not in ("attention", "flat"):
-            raise ValueError(f"ActionHeadConfig: env_estimator must be 'attention' or 'flat', got {self.env_estimator!r}")
+            raise ValueError(
+                f"ActionHeadConfig: env_estimator must be 'attention' or 'flat', got {self.env_estimator!r}"
+            )
         if self.env_estimator == "flat" and self.env_state_estimate and not self.vl_positions:
-            raise ValueError("ActionHeadConfig: env_estimator 'flat' places the tokens by vl_positions; set it")
+            raise ValueError(
+                "ActionHeadConfig: env_estimator 'flat' places the tokens by vl_positions; set it"
+            )
         if self.vl_positions < 0:
             raise ValueError(f"ActionHeadConfig: vl_positions must be >= 0, got {self.vl_positions}")
         if self.action_horizon > self.max_seq_len:

@@ -261,7 +261,9 @@ def run_cli(argv: list[str]) -> None:
 
     rc = typer.main.get_command(app).main(args=argv, prog_name="pvi-pipeline", standalone_mode=False)
     if isinstance(rc, int) and rc != 0:
-        raise PartialFailure(f"`pvi-pipeline {' '.join(argv)}` exited with code {rc}; the later steps did not run")
+        raise PartialFailure(
+            f"`pvi-pipeline {' '.join(argv)}` exited with code {rc}; the later steps did not run"
+        )
 
 
 def _argv_now(step: Step, train_device: str = "cpu") -> list[str]:

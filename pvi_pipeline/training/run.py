@@ -151,7 +151,11 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu", step: int 
     """
     run_dir = Path(run_dir)
     record = read_record(run_dir)
-    ckpt = _checkpoint_at(run_dir, step) if step is not None else last_checkpoint(run_dir / "checkpoints", strict=True)
+    ckpt = (
+        _checkpoint_at(run_dir, step)
+        if step is not None
+        else last_checkpoint(run_dir / "checkpoints", strict=True)
+    )
     if ckpt is None:
         raise UserError(f"{run_dir}: no complete checkpoint under checkpoints/ (train it first)")
     train = record.train

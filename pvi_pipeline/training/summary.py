@@ -38,7 +38,9 @@ def run_summary(
     inputs = ["state", vlm] + (["environment_state"] if head.get("env_state_dim") else []) + list(record.aux)
     if head.get("env_state_estimate"):
         readout = head.get("env_estimator", "attention")
-        inputs.append(f"environment_state estimated from the VLM tokens ({readout} readout, its MSE added to the loss)")
+        inputs.append(
+            f"environment_state estimated from the VLM tokens ({readout} readout, its MSE added to the loss)"
+        )
     start = f"resuming at step {resume_step}" if resume_step else "from step 0"
     base = f", init {cfg.init}" if cfg.init else ""
     threads = f", {torch.get_num_threads()} threads" if device.type == "cpu" else ""

@@ -37,4 +37,6 @@ for k in range(n):
     print(f"seed {seed} est-true first 3 fields (cm) {np.round(e, 1)}", flush=True)
 errs = np.abs(np.array(errs))
 xy = np.linalg.norm(errs[:, :2], axis=1)
-print(f"mean |err| cm {errs.mean(0).round(2)}; xy within 1 cm {int((xy < 1).sum())}/{n}, within 2 cm {int((xy < 2).sum())}/{n}")
+print(
+    f"mean |err| cm {errs.mean(0).round(2)}; xy within 1 cm {int((xy < 1).sum())}/{n}, within 2 cm {int((xy < 2).sum())}/{n}"
+)
