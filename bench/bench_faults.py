@@ -767,19 +767,19 @@ w.LeRobotWriter.finalize = finalize_then_die
 def damage(path: Path, mode: str, rng: random.Random, value_bytes: int | None = None) -> str:
     """Flip one byte, delete the file or cut it to half; says what was done.
 
-    value_bytes: the file is raw little-endian floats of this width: flip the top byte of one
-    value (sign and exponent bits, the flip that turns a value into garbage). A flip of mantissa
-    bits leaves a plausible value that only a checksum of the chunk can catch."""
+    value_bytes: the file holds little-endian floats of this width: flip the lowest bit of one
+    value's lowest byte, a change that leaves a plausible value (only a checksum catches it).
+    Otherwise all bits of one byte are flipped."""
     size = path.stat().st_size
     if mode == "flip":
         at = rng.randrange(size)
         if value_bytes:
-            at = at - at % value_bytes + value_bytes - 1
+            at -= at % value_bytes
         with open(path, "r+b") as f:
             f.seek(at)
             byte = f.read(1)[0]
             f.seek(at)
-            f.write(bytes([byte ^ 0xFF]))
+            f.write(bytes([byte ^ (0x01 if value_bytes else 0xFF)]))
         return f"flipped byte {at} of {path.name} ({size} B)"
     if mode == "delete":
         path.unlink()

@@ -34,6 +34,9 @@ ITEMSIZE = {"vjepa2": 2, "vl_embs": 4}
 
 
 def _store(path: Path, **kw) -> CacheStore:
+    """A store with one chunk file per sample (shard_samples 0; tests/test_cache_shards.py has
+    the same checks on shards)."""
+    kw.setdefault("shard_samples", 0)
     return make_synthetic_store(path, num_episodes=3, lengths=LENGTHS, aux=AUX, **kw)
 
 
@@ -47,8 +50,11 @@ def _store_made_before_checksums(path: Path, **kw) -> CacheStore:
 
 
 def _drop_checksum_attribute(path: Path) -> None:
+    """Root attributes as stores made before checksums had them (no "checksum", no "shard_samples")."""
     root = zarr.open_group(str(path), mode="r+")
     del root.attrs["checksum"]
+    if "shard_samples" in root.attrs:
+        del root.attrs["shard_samples"]
 
 
 def _chunk(store: CacheStore, feature: str, row: int, unit: str = UNIT) -> Path:
@@ -104,7 +110,7 @@ def _files(root: Path) -> dict[str, tuple[str, int]]:
 def test_direct_writer_bytes_equal_zarrs_with_crc32c(tmp_path, streamed):
     from zarr.codecs import Crc32cCodec
 
-    layout = synthetic_layout(aux=AUX)
+    layout = synthetic_layout(aux=AUX, shard_samples=0)
     store = CacheStore.create(tmp_path / "s.zarr", layout, {}, synthetic_units(2))
     unit = store.units()[0]
     arrays = synthetic_arrays(layout, unit)
@@ -201,6 +207,7 @@ def test_probe_stops_on_a_flipped_byte(tmp_path, capsys):
         lengths=[6] * 5,
         env_state_dim=2,
         aux={"vjepa2": ((4, 4), "float32")},
+        shard_samples=0,
     )
     _flip(_chunk(store, "vjepa2", 4), 0)
     argv = ["probe", "--cache", store.path, "--target", "0", "--feature", "vjepa2", "--folds", "2"]
@@ -292,7 +299,7 @@ def test_new_units_of_a_store_made_before_checksums_keep_its_chain(tmp_path):
     """Continuing an old store with today's settings (checksums on) is not refused, and the units
     it writes have the store's own chain, so one store never mixes two."""
     store = _store_made_before_checksums(tmp_path / "old.zarr")
-    today = synthetic_layout(num_episodes=3, aux=AUX)
+    today = synthetic_layout(num_episodes=3, aux=AUX, shard_samples=0)
     assert today.checksum == "crc32c" and today.fingerprint() != store.fingerprint
     again = CacheStore.create(store.path, today, {}, synthetic_units(3, LENGTHS))
     assert again.fingerprint == store.fingerprint
@@ -317,7 +324,7 @@ def test_extract_continues_a_store_made_before_checksums(tmp_path, capsys, datas
     out = tmp_path / "old.zarr"
     argv = ["extract", "--dataset", str(dataset), "--out", str(out), "--vlm", "none", "--frames", "2"]
     with monkeypatch.context() as m:
-        m.setattr(extraction, "CacheLayout", functools.partial(CacheLayout, checksum="none"))
+        m.setattr(extraction, "CacheLayout", functools.partial(CacheLayout, checksum="none", shard_samples=0))
         assert cli.run(argv) == 0
     _drop_checksum_attribute(out)
     store = CacheStore.open(out)
@@ -340,8 +347,10 @@ def test_extract_writes_checksummed_chunks(tmp_path, capsys, dataset):
     store = CacheStore.open(out)
     assert store.layout.checksum == "crc32c"
     assert zarr.open_group(str(out), mode="r").attrs["checksum"] == "crc32c"
-    path = _chunk(store, "vjepa2", 1, "00_000000")
-    _flip(path, 4)
+    path = next((out / "vjepa2" / "ep_00_000000").glob("c.*"))  # the unit's shard file
+    index = store.open_array("vjepa2", "00_000000").shards[0]
+    offset = int(np.frombuffer(path.read_bytes()[-(index * 16 + 4) : -4], dtype="<u8")[2])  # sample 1
+    _flip(path, offset + 4)
     rc, text, _ = _verify(out, capsys)
     assert rc == USER_ERROR_EXIT_CODE
     assert f"sample 1: vjepa2/ep_00_000000/{path.name} fails its crc32c checksum" in text, text

@@ -26,6 +26,7 @@ UNIT = "00_000001"  # episode 1: 8 samples in the stores below
 
 
 def _store(tmp_path, **kw):
+    kw.setdefault("shard_samples", 0)  # a chunk file per sample; shards: test_cache_shards.py
     return make_synthetic_store(tmp_path / "c.zarr", num_episodes=3, lengths=[6, 8, 7], **kw)
 
 
@@ -194,7 +195,7 @@ def test_the_advice_of_a_corrupt_chunk_error_heals_the_cache(tmp_path, capsys, d
     out = tmp_path / "c.zarr"
     argv = _extract(dataset, out)
     assert cli.run(argv) == 0
-    chunk = next((out / "vjepa2" / "ep_00_000001").glob("c.2.*"))
+    chunk = next((out / "vjepa2" / "ep_00_000001").glob("c.*"))  # the unit's shard file
     intact, other = chunk.read_bytes(), sorted((out / "vjepa2" / "ep_00_000000").glob("c.*"))
     other_bytes = [f.read_bytes() for f in other]
     chunk.write_bytes(intact[:10])

@@ -61,7 +61,7 @@ def codec_chain(codecs: Any) -> tuple[bool, bool]:
     """(compressed, checksummed) of a large feature's codec chain, one of those the store writes:
     little-endian bytes, then blosc if compressed, then crc32c if checksummed. ValueError else.
 
-    A sharded layout can keep the same per-chunk chain as its sharding codec's inner codecs."""
+    Of a sharded array, pass `chunk_codecs(array)`: its sharding codec's inner chain."""
     from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec
 
     codecs = list(codecs)
@@ -72,6 +72,38 @@ def codec_chain(codecs: Any) -> tuple[bool, bool]:
     if not plain or (rest and not compressed):
         raise ValueError(f"codecs {codecs} are not ones this store writes")
     return compressed, checksummed
+
+
+def chunk_codecs(array: Any) -> list[Any]:
+    """The codecs of one chunk (one sample) of a zarr array: its own chain, or, when the array is
+    sharded, the inner chain of its sharding codec."""
+    from zarr.codecs import ShardingCodec
+
+    codecs = list(array.metadata.codecs)
+    if len(codecs) == 1 and isinstance(codecs[0], ShardingCodec):
+        return list(codecs[0].codecs)
+    return codecs
+
+
+def blosc_codec() -> Any:
+    """The compressor of `extract --compress` (zstd level 1, byte shuffle, 1 MiB blocks)."""
+    from zarr.codecs import BloscCodec
+
+    return BloscCodec(cname="zstd", clevel=1, shuffle="shuffle", typesize=2, blocksize=1 << 20)
+
+
+def encode_chunk(sample: np.ndarray, compressed: bool, checksummed: bool) -> list[Any]:
+    """The encoded buffers of one chunk, as the store's codec chain makes them: the sample's
+    little-endian bytes, blosc'd with `blosc_codec()`'s settings if compressed, then their
+    crc32c if checksummed. `sample` must be C-contiguous little-endian."""
+    import numcodecs.blosc
+
+    data: Any = sample.data
+    if compressed:
+        data = numcodecs.blosc.compress(
+            sample.view(np.uint8), b"zstd", 1, numcodecs.blosc.SHUFFLE, 1 << 20, typesize=2
+        )
+    return [data, crc32c_trailer(data)] if checksummed else [data]
 
 
 def crc32c_trailer(encoded: Any) -> bytes:
@@ -90,7 +122,7 @@ def decode_chunk(array: Any, data: bytes) -> np.ndarray:
     shape = tuple(array.chunks)
     dtype = np.dtype(array.dtype).newbyteorder("<")
     expected = int(np.prod(shape)) * dtype.itemsize
-    compressed, checksummed = codec_chain(array.metadata.codecs)
+    compressed, checksummed = codec_chain(chunk_codecs(array))
     trailer = CRC32C_BYTES if checksummed else 0
     encoded = memoryview(data)[: max(0, len(data) - trailer)]
     if compressed:

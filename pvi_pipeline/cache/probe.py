@@ -75,7 +75,7 @@ def _env_state_names(store) -> list[str]:
 
 def read_samples(store, names: list[str], units: np.ndarray, rows: np.ndarray):
     """({name: float32 [n, ...]}, order): the cached rows (units[i], rows[i]) of each feature, read
-    one unit at a time (large features: one chunk file per sample); row j of every array is sample
+    one unit at a time (large features: sample by sample); row j of every array is sample
     order[j]."""
     from pvi_pipeline.cache.loader import to_torch
 

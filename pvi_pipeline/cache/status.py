@@ -73,6 +73,7 @@ def store_status(path: str | os.PathLike) -> str:
         f"samples: {samples_done} / {samples_all} committed; {human_bytes(disk)} on disk"
         + (f" ({human_bytes(disk / samples_done)} per sample)" if samples_done else ""),
         checksum_line(store.layout),
+        files_line(store.layout, units),
     ]
     times = sorted(done[u].get("committed_at", 0) for u in committed)
     left = len(units) - len(committed) - len(bad)  # failed units wait for a re-run
@@ -99,6 +100,21 @@ def checksum_line(layout: CacheLayout) -> str:
         "chunk checksums: none (a store made before them): sizes and values are checked on read, "
         "a flipped byte that leaves a plausible value is not"
     )
+
+
+def large_files(layout: CacheLayout, units: list[UnitSpec]) -> int:
+    """Chunk or shard files the large features of `units` take (zarr.json files left out)."""
+    per = layout.shard_samples
+    large = sum(f.large for f in layout.features.values())
+    return large * sum(-(-u.num_samples // per) if per else u.num_samples for u in units)
+
+
+def files_line(layout: CacheLayout, units: list[UnitSpec]) -> str:
+    n = sum(u.num_samples for u in units)
+    files = large_files(layout, units)
+    how = f"up to {layout.shard_samples} samples per shard file" if layout.shard_samples else "one file per sample"
+    rate = f", {1000 * files / n:.1f} per 1000 samples" if n else ""
+    return f"large-feature files: {files} ({how}{rate})"
 
 
 def verify_store(
@@ -145,6 +161,12 @@ def _verify_bar(total: int, progress: bool):
     return tqdm(total=total, unit="sample", desc="verify", dynamic_ncols=True, disable=not progress)
 
 
+def _files_of(layout: CacheLayout, large: bool) -> str:
+    if not large:
+        return "1 shard per episode"
+    return f"{layout.shard_samples} per shard file" if layout.shard_samples else "1 chunk file per sample"
+
+
 def plan_text(layout: CacheLayout, units: list[UnitSpec], samples_per_s: float = 100.0) -> str:
     """The dry-run report: units, samples, bytes per sample per feature, totals, read bandwidth."""
     n = sum(u.num_samples for u in units)
@@ -158,14 +180,15 @@ def plan_text(layout: CacheLayout, units: list[UnitSpec], samples_per_s: float =
     for name, f in sorted(layout.features.items(), key=lambda kv: -kv[1].bytes_per_sample):
         lines.append(
             f"  {name:<14} {f.logical_dtype:<9} {str(f.shape):<18} {human_bytes(f.bytes_per_sample):>10}"
-            f"   {'1 chunk file per sample' if f.large else '1 shard per episode'}"
+            f"   {_files_of(layout, f.large)}"
         )
     lines += [
         f"  {'total':<14} {'':<9} {'':<18} {human_bytes(per):>10}",
         f"total: {human_bytes(per * n)} uncompressed"
         + (" (blosc-zstd1 saves ~1.2x fp16 / ~1.4-1.8x bf16)" if layout.compress else ""),
         f"a trainer reading {samples_per_s:.0f} samples/s needs {human_bytes(per * samples_per_s)}/s of random reads",
-        checksum_line(layout) + (" (4 B per chunk file)" if layout.checksum == "crc32c" else ""),
+        checksum_line(layout) + (" (4 B per sample)" if layout.checksum == "crc32c" else ""),
+        files_line(layout, units),
         "shrink options: --anchor-stride K divides samples by K; --pool P divides spatial tokens by P^2;"
         " --last-tubelet-only keeps 1 of T/2 V-JEPA2 time slots",
     ]

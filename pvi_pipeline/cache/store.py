@@ -15,7 +15,10 @@ their own `ep_<unit>` arrays, each written in a temp folder, synced once per uni
 write the same file, and a reader never sees half a unit.
 
 Large-feature chunks end with zarr's crc32c codec (layout "checksum": "crc32c"; stores made before
-have "none"), checked on every read and by `verify_unit` (`status --verify`).
+have "none"), checked on every read and by `verify_unit` (`status --verify`). They are grouped
+`layout.shard_samples` to a shard file (zarr v3's sharding format, cache/shards.py); stores made
+before shards have one chunk file per sample (`shard_samples` 0). A sample read reads only its
+own bytes either way.
 """
 
 from __future__ import annotations
@@ -32,8 +35,17 @@ from typing import Any
 import numpy as np
 
 from pvi_pipeline.atomic import replacing
-from pvi_pipeline.cache.integrity import VALUE_LIMIT, bad_rows, codec_chain, crc32c_trailer, decode_chunk
+from pvi_pipeline.cache.integrity import (
+    VALUE_LIMIT,
+    bad_rows,
+    blosc_codec,
+    chunk_codecs,
+    codec_chain,
+    decode_chunk,
+    encode_chunk,
+)
 from pvi_pipeline.cache.ledger import LEDGER_DIR, Lease, Ledger, read_json
+from pvi_pipeline.cache.shards import INDEX_CACHE, ShardIndexError, ShardWriter
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas.cache import ENV_STATE_FEATURE, SCHEMA_VERSION, CacheLayout, FeatureSpec, UnitSpec
 
@@ -163,9 +175,12 @@ class CacheStore:
     def check_layout(self, layout: CacheLayout) -> None:
         """UserError naming what differs when `layout` (these settings) is not the store's.
 
-        The chunk checksum is the store's own: a re-run continues a store in the codec chain it
-        was made with (a store made before checksums gets none), so it is not compared."""
-        layout = layout.model_copy(update={"checksum": self.layout.checksum})
+        The chunk checksum and the shard size are the store's own: a re-run continues a store in
+        the file layout it was made with (a store made before checksums or shards gets none), so
+        they are not compared."""
+        layout = layout.model_copy(
+            update={"checksum": self.layout.checksum, "shard_samples": self.layout.shard_samples}
+        )
         if self.fingerprint in (layout.fingerprint(), layout.fingerprint(with_roots=True)):
             return
         diffs = _differences(self.layout.identity_dict(), layout.identity_dict())
@@ -228,6 +243,8 @@ class CacheStore:
         """Sample `row` of a large feature of a committed unit, read from its chunk file (stored
         dtype, read-only). `array`: the opened `open_array(feature, unit)`, to skip its zarr.json."""
         array = array if array is not None else self.open_array(feature, unit)
+        if array.shards is not None:
+            return self._read_from_shard(feature, unit, array, row)[0]
         return self._read_chunk(feature, unit, array, (row, *(0,) * (array.ndim - 1)))[0]
 
     def read_unit(self, unit: str, features: list[str] | None = None) -> dict[str, np.ndarray]:
@@ -237,7 +254,10 @@ class CacheStore:
 
     def _read_array(self, feature: str, unit: str) -> np.ndarray:
         array = self.open_array(feature, unit)
-        if array.shards is None:  # chunk files (large features): each one read and checked here
+        if self.layout.features[feature].large:  # each sample's chunk read and checked here
+            if array.shards is not None:
+                rows = range(array.shape[0])
+                return np.concatenate([self._read_from_shard(feature, unit, array, r) for r in rows])
             return np.concatenate([self._read_chunk(feature, unit, array, c) for c in _chunk_coords(array)])
         folder = self.path / feature / array_name(unit)
         for coords in _chunk_coords(array):  # shards (small features): zarr checks their index
@@ -252,12 +272,7 @@ class CacheStore:
         return values
 
     def _read_chunk(self, feature: str, unit: str, array: Any, coords: tuple[int, ...]) -> np.ndarray:
-        path = (
-            self.path
-            / feature
-            / array_name(unit)
-            / array.metadata.chunk_key_encoding.encode_chunk_key(coords)
-        )
+        path = self._chunk_path(feature, unit, array, coords)
         rows = _rows_of(array, coords)
         try:
             values = decode_chunk(array, path.read_bytes())
@@ -267,6 +282,28 @@ class CacheStore:
             raise self.corrupt(unit, rows, path, str(err)) from None
         self._check_values(feature, unit, values, path, first_row=rows[0])
         return values
+
+    def _read_from_shard(self, feature: str, unit: str, array: Any, row: int) -> np.ndarray:
+        """Sample `row` (shape [1, ...]) of a sharded large feature: its bytes alone, through the
+        shard index (read once per file), checked like a chunk file."""
+        per_shard = array.shards[0]
+        shard = row // per_shard
+        path = self._chunk_path(feature, unit, array, (shard, *(0,) * (array.ndim - 1)))
+        try:
+            data = INDEX_CACHE.read(path, row - shard * per_shard, per_shard)
+            values = decode_chunk(array, data)
+        except FileNotFoundError:
+            raise self.corrupt(unit, _rows_of(array, (shard,)), path, "is missing (deleted?)") from None
+        except ShardIndexError as err:
+            raise self.corrupt(unit, _rows_of(array, (shard,)), path, str(err)) from None
+        except ValueError as err:
+            raise self.corrupt(unit, (row, row + 1), path, str(err)) from None
+        self._check_values(feature, unit, values, path, first_row=row)
+        return values
+
+    def _chunk_path(self, feature: str, unit: str, array: Any, coords: tuple[int, ...]) -> Path:
+        key = array.metadata.chunk_key_encoding.encode_chunk_key(coords)
+        return self.path / feature / array_name(unit) / key
 
     def _check_values(self, feature: str, unit: str, values: np.ndarray, path: Path, first_row: int) -> None:
         bad = bad_rows(values, self.layout.features[feature].logical_dtype)
@@ -317,11 +354,30 @@ class CacheStore:
             except CorruptChunk as err:
                 found.append(err)
                 continue
+            if array.shards is not None:
+                found += self._verify_shards(name, unit, array)
+                continue
             for coords in _chunk_coords(array):
                 try:
                     self._read_chunk(name, unit, array, coords)
                 except CorruptChunk as err:
                     found.append(err)
+        return found
+
+    def _verify_shards(self, feature: str, unit: str, array: Any) -> list[CorruptChunk]:
+        """Every sample of a sharded feature; a shard that is missing or whose index is damaged
+        is one error for the whole shard (its samples cannot be told apart)."""
+        found: list[CorruptChunk] = []
+        for coords in _chunk_coords(array):
+            lo, hi = _rows_of(array, coords)
+            for row in range(lo, hi):
+                try:
+                    self._read_from_shard(feature, unit, array, row)
+                except CorruptChunk as err:
+                    found.append(err)
+                    if not err.where.endswith("(deleted?)") and "shard index" not in err.where:
+                        continue
+                    break  # the shard as a whole
         return found
 
     def _check_marker(self, feature: str, unit: str, values: np.ndarray) -> None:
@@ -438,6 +494,7 @@ class UnitWriter:
         self.tmps: dict[str, Path] = {}
         self._arrays: dict[str, Any] = {}
         self._covered: dict[str, np.ndarray] = {}  # feature -> which samples were written
+        self._shards: dict[tuple[str, int], ShardWriter] = {}  # open shard files of large features
         self.write_s = 0.0
         store.clear_unit(unit.id)
 
@@ -458,14 +515,17 @@ class UnitWriter:
 
             spec = self.store.layout.features[name]
             shape = (self.unit.num_samples, *spec.shape)
+            per_shard = self.store.layout.shard_samples
+            # small features: the whole episode in one shard file, written in one call; large
+            # ones: `shard_samples` samples per shard file (or a file each), written directly
+            shards = shape if not spec.large else (min(per_shard, shape[0]), *spec.shape) if per_shard else None
             tmp = self.store.path / name / f".tmp-{array_name(self.unit.id)}-{uuid.uuid4().hex[:12]}"
             self.tmps[name] = tmp
             self._arrays[name] = zarr.create_array(
                 store=str(tmp),
                 shape=shape,
                 chunks=(1, *spec.shape),
-                # small features: the whole episode in one shard file, written in one call
-                shards=None if spec.large else shape,
+                shards=shards,
                 dtype=spec.dtype,
                 fill_value=_fill_value(spec.dtype),
                 compressors=_compressors(self.store.layout, spec) or None,
@@ -495,10 +555,29 @@ class UnitWriter:
 
     def _store(self, name: str, lo: int, data: np.ndarray) -> None:
         array = self._array(name)
-        if self.store.layout.features[name].large and _uncompressed(array):
+        large = self.store.layout.features[name].large
+        if large and array.shards is not None:
+            self._write_shard_chunks(name, array, lo, data)
+        elif large and _uncompressed(array):
             self._write_chunk_files(name, array, lo, data)
         else:
             array[lo : lo + len(data)] = data
+
+    def _write_shard_chunks(self, name: str, array: Any, lo: int, data: np.ndarray) -> None:
+        """Each sample's encoded chunk appended to its shard file (cache/shards.py), which stays
+        open until `commit` writes its index: batches of one shard may come in any order."""
+        data = np.ascontiguousarray(data, dtype=data.dtype.newbyteorder("<"))
+        compressed, checksummed = codec_chain(chunk_codecs(array))
+        per_shard = array.shards[0]
+        zeros = (0,) * (data.ndim - 1)
+        encode_key = array.metadata.chunk_key_encoding.encode_chunk_key
+        for i, sample in enumerate(data, start=lo):
+            shard = i // per_shard
+            writer = self._shards.get((name, shard))
+            if writer is None:
+                path = self.tmps[name] / encode_key((shard, *zeros))
+                writer = self._shards[(name, shard)] = ShardWriter(path, per_shard)
+            writer.add(i - shard * per_shard, encode_chunk(sample, compressed, checksummed))
 
     def _write_chunk_files(self, name: str, array: Any, lo: int, data: np.ndarray) -> None:
         """Each sample's chunk file written directly: the bytes zarr writes for a chunk with the
@@ -514,11 +593,12 @@ class UnitWriter:
         checksummed = codec_chain(array.metadata.codecs)[1]
         for i, sample in enumerate(data, start=lo):
             with open(folder / encode_key((i, *zeros)), "wb") as f:
-                f.write(sample.data)
-                if checksummed:
-                    f.write(crc32c_trailer(sample.data))
+                for part in encode_chunk(sample, False, checksummed):
+                    f.write(part)
 
     def abort(self) -> None:
+        for shard in self._shards.values():
+            shard.discard()
         for tmp in self.tmps.values():
             shutil.rmtree(tmp, ignore_errors=True)
 
@@ -548,6 +628,8 @@ class UnitWriter:
             t0 = time.perf_counter()
             for name, data in arrays.items():
                 self._store(name, 0, data)
+            for shard in self._shards.values():
+                shard.close()  # writes its index
             t1 = time.perf_counter()
             sync_to_disk()
             t2 = time.perf_counter()
@@ -598,11 +680,11 @@ def _compressors(layout: CacheLayout, spec: FeatureSpec) -> list[Any]:
     """The bytes-to-bytes codecs of a feature's chunks: for large features blosc with
     `--compress`, then crc32c where the store has checksums (last, over the bytes as stored:
     zarr checks it before it decodes). Small features have none (their shard index has its own)."""
-    from zarr.codecs import BloscCodec, Crc32cCodec
+    from zarr.codecs import Crc32cCodec
 
     codecs: list[Any] = []
     if spec.large and layout.compress:
-        codecs.append(BloscCodec(cname="zstd", clevel=1, shuffle="shuffle", typesize=2, blocksize=1 << 20))
+        codecs.append(blosc_codec())
     if spec.large and layout.checksum == "crc32c":
         codecs.append(Crc32cCodec())
     return codecs
@@ -650,7 +732,7 @@ def _write_manifest(root: Path, markers: list[dict[str, Any]]):
 
 def feature_spec_for(name: str, shape: tuple[int, ...], logical_dtype: str, source: str) -> FeatureSpec:
     """A FeatureSpec with the stored dtype (bf16 -> uint16 bits) and the chunking by source:
-    encoder and VLM features (MBs per sample at paper sizes) get one chunk file per sample, the
+    encoder and VLM features (MBs per sample at paper sizes) get one chunk per sample (sharded), the
     data arrays (state, action, masks, indices: bytes per sample) one shard per episode."""
     stored = "uint16" if logical_dtype == "bfloat16" else logical_dtype
     return FeatureSpec(

@@ -11,6 +11,7 @@ from pvi_pipeline.cache.store import CacheStore, feature_spec_for
 from pvi_pipeline.schemas.cache import (
     ENV_STATE_FEATURE,
     NEW_STORE_CHECKSUM,
+    NEW_STORE_SHARD_SAMPLES,
     CacheLayout,
     Checksum,
     DatasetRef,
@@ -27,10 +28,12 @@ def synthetic_layout(
     compress: bool = False,
     env_state_dim: int = 0,
     checksum: Checksum = NEW_STORE_CHECKSUM,
+    shard_samples: int = NEW_STORE_SHARD_SAMPLES,
 ) -> CacheLayout:
     """aux: encoder name -> ((N, d_E), logical dtype); vlm: ((S, D), logical dtype);
     env_state_dim > 0 adds the optional `environment_state` [E] array; checksum "none": the
-    codec chain of stores made before chunk checksums."""
+    codec chain of stores made before chunk checksums; shard_samples 0: one chunk file per sample
+    (stores made before shards)."""
     aux = aux if aux is not None else {"vjepa2": ((12, 8), "bfloat16")}
     features = {n: feature_spec_for(n, shape, dt, "encoder") for n, (shape, dt) in aux.items()}
     (s, d), vdt = vlm
@@ -59,6 +62,7 @@ def synthetic_layout(
         window={"num_frames": 2, "sample_fps": 4.0, "action_horizon": ACTION_HORIZON},
         compress=compress,
         checksum=checksum,
+        shard_samples=shard_samples,
         features=features,
     )
 

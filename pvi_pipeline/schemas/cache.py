@@ -24,6 +24,11 @@ SCHEMA_VERSION = 1
 Checksum = Literal["none", "crc32c"]
 NEW_STORE_CHECKSUM: Checksum = "crc32c"
 
+# Large features: samples per shard file (zarr v3's sharding codec; one file holds that many
+# samples of one unit, read one sample at a time through the shard index). 0: one chunk file per
+# sample, the layout of stores made before shards (their root attributes have no "shard_samples").
+NEW_STORE_SHARD_SAMPLES = 256
+
 
 # Names of the small per-sample arrays every store has (besides encoder and VLM features).
 SMALL_FEATURES = (
@@ -115,14 +120,18 @@ class CacheLayout(_Strict):
     shrink: ShrinkOptions = ShrinkOptions()
     compress: bool = False
     checksum: Checksum = Field(NEW_STORE_CHECKSUM, description="checksum codec of the large features")
+    shard_samples: int = Field(
+        NEW_STORE_SHARD_SAMPLES, ge=0, description="large features: samples per shard file (0: a file each)"
+    )
     features: dict[str, FeatureSpec]
 
     @classmethod
     def from_attrs(cls, attrs: dict[str, Any]) -> CacheLayout:
         """The layout in a store's root attributes (which also hold fingerprint and stats). A store
-        made before chunk checksums has no "checksum" attribute: its chunks carry none."""
+        made before chunk checksums has no "checksum" attribute: its chunks carry none; one made
+        before shards has no "shard_samples": one chunk file per sample."""
         fields = {k: v for k, v in attrs.items() if k in cls.model_fields}
-        return cls.model_validate({"checksum": "none"} | fields)
+        return cls.model_validate({"checksum": "none", "shard_samples": 0} | fields)
 
     def fingerprint(self, with_roots: bool = False) -> str:
         """sha256 (first 16 hex digits) of the canonical JSON of the layout, paths left out.
@@ -137,11 +146,13 @@ class CacheLayout(_Strict):
         return hashlib.sha256(blob).hexdigest()[:16]
 
     def identity_dict(self, with_roots: bool = False) -> dict[str, Any]:
-        """The layout as the fingerprint sees it (location fields dropped; "checksum" only where
-        there is one, so stores made before checksums keep their fingerprint)."""
+        """The layout as the fingerprint sees it (location fields dropped; "checksum" and
+        "shard_samples" only where set, so stores made before them keep their fingerprint)."""
         d = self.model_dump(mode="json")
         if d["checksum"] == "none":
             d.pop("checksum")
+        if d["shard_samples"] == 0:
+            d.pop("shard_samples")
         for spec in [*d["encoders"].values(), d["vlm"]]:
             spec.pop("checkpoint", None)
         if not with_roots:
