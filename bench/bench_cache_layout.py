@@ -1,117 +1,147 @@
-"""Cache file layout: write and random-read rates, files per 1000 samples, by shard size.
+"""Cache layouts: bytes and files per sample, write and loader read rates, per setting.
 
-    python bench/bench_cache_layout.py                       # tiny and paper-size samples
-    python bench/bench_cache_layout.py --sizes paper --shards 0 256 --cold
+    python bench/bench_cache_layout.py                         # every setting, tiny and paper
+    python bench/bench_cache_layout.py --sizes paper --settings plain-files int8 --workers 2
 
-For each shard size (`shard_samples`, 0 = one chunk file per sample, the layout of stores made
-before shards) and sample size it builds a synthetic store with the real writer (seeded random
-bf16 / float32 features, crc32c on), timing `write_unit` (encode, checksum, write, one sync per
-unit), then reads every committed sample once in a seeded random order through
-`CacheStore.read_sample` (what the loader's reader threads call: checksum and value checks
-included) on one thread. `--cold` drops the page cache before the read (needs root); otherwise
-the read is warm (the store was just written). Prints one markdown row per setting.
+Each setting is a synthetic store made by the real writer (seeded random features, crc32c on):
+its large features quantized (`--storage`), compressed (`--compress`), sharded or not, with the
+token count a shrink option leaves (`--pool 2` and `--last-tubelet-only` keep a quarter of an
+8-frame V-JEPA2 window's tokens). Timed:
 
-Sample sizes: "tiny" is the tiny presets' V-JEPA2 tokens (192 x 64 float32) and VLM embeddings
-(16 x 64 float32); "paper" is vjepa2-vitg-384's 6912 x 1408 bf16 (19.5 MB) and vlm-groot-n1.5's
-embeddings (1280 x 1536 bf16 here, 3.9 MB; the dry-run of docs/cache_format.md gives 3.7 MB).
+- write: `synthetic_arrays` excluded; quantizing (`cache.quantize.encode_arrays`, what the
+  extract I/O thread does) and `write_unit` (encode, checksum, write, one sync per unit);
+- read: one epoch of `CacheLoader` (random order, `--workers` reader threads, the checks, the
+  batch stacked and dequantized on the CPU as `train --device cpu` does), warm page cache.
+
+"tiny" is the tiny presets' shapes (V-JEPA2 192 x 64 float32, VLM 16 x 64 float32); "paper" is
+vjepa2-vitg-384 at 8 frames (6912 x 1408 bf16, 19.5 MB) and vlm-groot-n1.5 (896 x 2048 bf16,
+3.7 MB), V-JEPA2 + VLM only (the issue's 3 MB target covers those two). One markdown row each.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
-import subprocess
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 SIZES = {
     "tiny": {"aux": ((192, 64), "float32"), "vlm": ((16, 64), "float32"), "units": 8, "length": 150},
-    "paper": {"aux": ((6912, 1408), "bfloat16"), "vlm": ((1280, 1536), "bfloat16"), "units": 2, "length": 40},
+    "paper": {"aux": ((6912, 1408), "bfloat16"), "vlm": ((896, 2048), "bfloat16"), "units": 2, "length": 48},
+}
+
+# name -> (token fraction kept, --storage, --compress, shard_samples)
+SETTINGS = {
+    "plain-files": (1, "", False, 0),  # stores made before shards: the reference
+    "plain": (1, "", False, 256),
+    "zstd": (1, "", True, 256),
+    "int8": (1, "int8", False, 256),
+    "int8-g128": (1, "int8-g128", False, 256),
+    "fp8": (1, "fp8", False, 256),
+    "int4": (1, "int4", False, 256),
+    "pool2": (4, "", False, 256),
+    "last-tubelet": (4, "", False, 256),
+    "last-tubelet+int8": (4, "int8", False, 256),
+    "last-tubelet+int4": (4, "int4", False, 256),
+    "last-tubelet+int8,vl-int4": (4, "int8,vl_embs=int4", False, 256),
 }
 
 
-def drop_page_cache() -> None:
-    os.sync()
-    subprocess.run(["sh", "-c", "echo 3 > /proc/sys/vm/drop_caches"], check=True)
+def measure(work: Path, size: str, setting: str, workers: int, seed: int) -> dict:
+    import numpy as np
 
-
-def measure(work: Path, size: str, shard: int, cold: bool, seed: int) -> dict:
-    from pvi_pipeline.cache.shards import INDEX_CACHE
+    from pvi_pipeline.cache.loader import CacheLoader
+    from pvi_pipeline.cache.quantize import encode_arrays
+    from pvi_pipeline.cache.status import large_files
     from pvi_pipeline.cache.store import CacheStore
     from pvi_pipeline.cache.synthetic import synthetic_arrays, synthetic_layout, synthetic_units
+    from pvi_pipeline.schemas.keys import ACTION_DIM, STATE_DIM
 
     spec = SIZES[size]
+    keep, storage, compress, shard = SETTINGS[setting]
+    (tokens, width), dtype = spec["aux"]
+    aux = {"vjepa2": ((tokens // keep, width), dtype)}
+    plain = synthetic_layout(num_episodes=spec["units"], aux=aux, vlm=spec["vlm"], shard_samples=shard)
     layout = synthetic_layout(
-        num_episodes=spec["units"], aux={"vjepa2": spec["aux"]}, vlm=spec["vlm"], shard_samples=shard
+        num_episodes=spec["units"], aux=aux, vlm=spec["vlm"], shard_samples=shard, compress=compress, storage=storage
     )
     units = synthetic_units(spec["units"], [spec["length"]] * spec["units"])
-    path = work / f"{size}-{shard}.zarr"
-    store = CacheStore.create(path, layout, {}, units)
+    stats = {
+        "state": {"min": [-2.0] * STATE_DIM, "max": [2.0] * STATE_DIM},
+        "action": {"min": [-2.0] * ACTION_DIM, "max": [2.0] * ACTION_DIM},
+    }
+    path = work / f"{size}-{setting}.zarr"
+    store = CacheStore.create(path, layout, stats, units)
     write_s = 0.0
     for unit in store.units():
-        arrays = synthetic_arrays(layout, unit, seed=seed)
+        arrays = synthetic_arrays(plain, unit, seed=seed)  # the encoder's values
         t0 = time.perf_counter()
-        store.write_unit(unit, arrays)
+        store.write_unit(unit, encode_arrays(layout.features, arrays))
         write_s += time.perf_counter() - t0
         del arrays
     store.rebuild_manifest()
     n = sum(u.num_samples for u in units)
-    files = sum(
-        1 for f in ("vjepa2", "vl_embs") for d in (path / f).iterdir() for c in d.iterdir() if c.name != "zarr.json"
-    )
-    if cold:
-        drop_page_cache()
-    INDEX_CACHE._indexes.clear()
-    order = [(u.id, r) for u in store.units() for r in range(u.num_samples)]
-    np.random.default_rng(seed).shuffle(order)
-    arrays = {(f, u.id): store.open_array(f, u.id) for f in ("vjepa2", "vl_embs") for u in store.units()}
+    large = sum(f.bytes_per_sample for f in layout.features.values() if f.large)
+    disk = sum(f.stat().st_size for _, f in _large_files(path, layout))
+    loader = CacheLoader(path, aux=["vjepa2"], batch_size=16, seed=seed, num_workers=workers)
+    next(loader)  # thread start-up
     t0 = time.perf_counter()
-    for unit, row in order:
-        for f in ("vjepa2", "vl_embs"):
-            store.read_sample(f, unit, row, arrays[(f, unit)])
+    for _ in range(-(-n // 16)):
+        batch = next(loader)
     read_s = time.perf_counter() - t0
+    loader.close()
+    assert np.isfinite(batch["aux"]["vjepa2"].float().numpy()).all()
     shutil.rmtree(path)
     return {
-        "size": size,
-        "shard_samples": shard,
-        "mb_per_sample": layout.bytes_per_sample / 1e6,
-        "files_per_1000": 1000 * files / n,
+        "mb_per_sample": large / 1e6,
+        "disk_mb_per_sample": disk / n / 1e6,
+        "files_per_1000": 1000 * large_files(layout, units) / n,
         "write_per_s": n / write_s,
-        "read_per_s": n / read_s,
-        "read_mb_s": n * layout.bytes_per_sample / 1e6 / read_s,
+        "read_per_s": -(-n // 16) * 16 / read_s,
     }
+
+
+def _large_files(path: Path, layout):
+    for name, f in layout.features.items():
+        if f.large:
+            for folder in (path / name).iterdir():
+                for chunk in folder.iterdir():
+                    if chunk.name != "zarr.json":
+                        yield name, chunk
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--sizes", nargs="+", default=list(SIZES), choices=list(SIZES))
-    p.add_argument("--shards", nargs="+", type=int, default=[0, 16, 64, 256])
-    p.add_argument("--cold", action="store_true", help="drop the page cache before each read (root)")
+    p.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    p.add_argument("--workers", type=int, default=2, help="loader reader threads")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
 
     import torch
 
+    from pvi_pipeline.errors import UserError
+
     torch.set_num_threads(1)
     work = Path(tempfile.mkdtemp(prefix="bench_cache_layout_"))
-    print("| sample | shard_samples | MB/sample | large files / 1000 samples | write samples/s | "
-          "random read samples/s (MB/s) |")  # fmt: skip
-    print("|---|---|---|---|---|---|")
+    print("| sample | setting | MB / sample (large) | on disk | large files / 1000 samples | "
+          "write samples/s | loader samples/s |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
     try:
         for size in args.sizes:
-            for shard in args.shards:
-                runs = [measure(work, size, shard, args.cold, args.seed + i) for i in range(args.repeats)]
-                w = "–".join(f"{r['write_per_s']:.0f}" for r in runs)
-                rd = "–".join(f"{r['read_per_s']:.0f}" for r in runs)
-                mb = "–".join(f"{r['read_mb_s']:.0f}" for r in runs)
+            for setting in args.settings:
+                try:
+                    runs = [measure(work, size, setting, args.workers, args.seed + i) for i in range(args.repeats)]
+                except UserError as err:  # e.g. groups of 128 channels in a 64-wide feature
+                    print(f"| {size} | {setting} | n/a: {err} | | | | |", flush=True)
+                    continue
                 r = runs[0]
-                print(f"| {size} | {shard or 'none (file per sample)'} | {r['mb_per_sample']:.2f} | "
-                      f"{r['files_per_1000']:.0f} | {w} | {rd} ({mb}) |", flush=True)  # fmt: skip
+                write = "–".join(f"{x['write_per_s']:.0f}" for x in runs)
+                read = "–".join(f"{x['read_per_s']:.0f}" for x in runs)
+                print(f"| {size} | {setting} | {r['mb_per_sample']:.3f} | {r['disk_mb_per_sample']:.3f} | "
+                      f"{r['files_per_1000']:.1f} | {write} | {read} |", flush=True)  # fmt: skip
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

@@ -52,6 +52,7 @@ def make_cache(
     encoders=("vjepa2-tiny",),
     batch_size: int = 16,
     name="cache",
+    storage: str = "",
 ) -> Path:
     from pvi_pipeline.cache.extraction import ExtractJob
     from pvi_pipeline.stages.extract import run
@@ -64,20 +65,23 @@ def make_cache(
         anchor_stride=anchor_stride,
         torch_threads=1,
         batch_size=batch_size,
+        storage=storage,
     )
     _, failed = run(job, progress=False)
     assert failed == 0
     return Path(job.out)
 
 
-def make_run(cache: Path, root: Path, method: str, init: Path | None = None, steps: int = 4, aux=()) -> Path:
+def make_run(
+    cache: Path, root: Path, method: str, init: Path | None = None, steps: int = 4, aux=(), name: str = ""
+) -> Path:
     from pvi_pipeline.schemas.run import TrainConfig
     from pvi_pipeline.training.session import train
 
     cfg = TrainConfig(
         caches=[str(cache)],
         method=method,
-        out=str(root / f"run-{method}"),
+        out=str(root / (name or f"run-{method}")),
         steps=steps,
         batch_size=4,
         checkpoint_every=steps,

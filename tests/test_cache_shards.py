@@ -16,7 +16,12 @@ import zarr
 from pvi_pipeline import cli
 from pvi_pipeline.cache import shards
 from pvi_pipeline.cache.store import CacheStore
-from pvi_pipeline.cache.synthetic import make_synthetic_store, synthetic_arrays, synthetic_layout, synthetic_units
+from pvi_pipeline.cache.synthetic import (
+    make_synthetic_store,
+    synthetic_arrays,
+    synthetic_layout,
+    synthetic_units,
+)
 from pvi_pipeline.errors import USER_ERROR_EXIT_CODE, UserError
 
 AUX = {"vjepa2": ((12, 8), "bfloat16")}
@@ -227,4 +232,6 @@ def test_a_store_made_before_shards_keeps_its_fingerprint_and_layout(tmp_path):
     again.write_unit(unit, synthetic_arrays(again.layout, unit))
     files = [f for f in os.listdir(again.path / "vjepa2" / f"ep_{unit.id}") if f != "zarr.json"]
     assert len(files) == unit.num_samples  # still a file per sample
-    assert np.array_equal(again.read_unit(unit.id, ["vjepa2"])["vjepa2"], synthetic_arrays(again.layout, unit)["vjepa2"])
+    assert np.array_equal(
+        again.read_unit(unit.id, ["vjepa2"])["vjepa2"], synthetic_arrays(again.layout, unit)["vjepa2"]
+    )

@@ -46,6 +46,33 @@ def _rollout_actions(policy, seed, steps=20):
     return np.stack(actions)
 
 
+def test_a_run_on_a_quantized_cache_is_fed_quantized_features_in_eval(runs):
+    """Training read int8 codes x scales; eval encodes online, so it must quantize the same way
+    (recorded in the run's config) or the policy sees other features than it was trained on."""
+    import torch
+
+    from pvi_pipeline.cache.quantize import roundtrip
+    from pvi_pipeline.evaluation.runtime import online_features
+    from pvi_pipeline.sim import get_task, make_env
+
+    root, _, _ = runs
+    dataset = next(p for p in root.iterdir() if (p / "meta" / "info.json").exists())
+    cache = helpers.make_cache(dataset, root, anchor_stride=2, name="q", storage="int8")
+    base = helpers.make_run(cache, root, "base", steps=2, name="q-base")
+    pvi = helpers.make_run(cache, root, "pvi", init=base, steps=2, aux=["vjepa2"], name="q-pvi")
+    assert json.loads((pvi / "config.json").read_text())["storage"] == {"vjepa2": "int8", "vl_embs": "int8"}
+    policy = RunPolicy.from_run(pvi, action_steps=8, sample_steps=2)
+    env = make_env(helpers.TASK, image_size=helpers.IMAGE_SIZE, render=True)
+    obs = env.reset(EVAL_SEED_BASE + 3)
+    policy.reset(env, get_task(helpers.TASK), EVAL_SEED_BASE + 3)
+    policy.history.append(obs["images"])
+    batch = policy.batch(obs, 0)
+    raw = online_features(policy.history, 0, policy.encoders, policy.vlm, policy.window, obs["instruction"])
+    env.close()
+    for got, online in ((batch["aux"]["vjepa2"], raw["vjepa2"]), (batch["vl_embs"], raw["vl_embs"])):
+        assert torch.equal(got, roundtrip(online, "int8")) and not torch.equal(got, online)
+
+
 def test_runtime_replans_every_action_steps_and_is_seeded(runs):
     _, _, pvi = runs
     policy = RunPolicy.from_run(pvi, action_steps=8, sample_steps=4)

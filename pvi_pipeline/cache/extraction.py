@@ -31,6 +31,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from pvi_pipeline.cache.features import PreparedEpisode, encode_prepared, prepare_episode
+from pvi_pipeline.cache.quantize import apply_storage, parse_storage_option, quantize_block
 from pvi_pipeline.cache.store import CacheStore, LeaseLost, feature_spec_for
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas.cache import (
@@ -65,9 +66,16 @@ class ExtractJob(BaseModel):
     device: str = "cpu"
     batch_size: int = Field(16, ge=1, description="windows per encoder forward")
     torch_threads: int | None = Field(None, ge=1, description="per worker; default DEFAULT_TORCH_THREADS")
+    storage: str = Field(
+        "",
+        description="--storage: storage type of the large features (cache/quantize.py), e.g. 'int8' "
+        "or 'vjepa2=int4,vl_embs=int8'; empty: the encoders' dtypes (plain)",
+    )
 
     def key(self) -> str:
-        return hashlib.sha256(self.model_dump_json().encode()).hexdigest()[:12]
+        # "storage" only where set: jobs made before it keep their key (experiment cache names)
+        exclude = None if self.storage else {"storage"}
+        return hashlib.sha256(self.model_dump_json(exclude=exclude).encode()).hexdigest()[:12]
 
 
 @dataclass
@@ -213,6 +221,8 @@ def make_plan(job: ExtractJob, num_views: int | None = None, identities: bool | 
     env_dim, env_note = env_state_dim(infos)
     if env_dim:  # a new small array only here: stores of other datasets keep their fingerprint
         features[ENV_STATE_FEATURE] = feature_spec_for(ENV_STATE_FEATURE, (env_dim,), "float32", "data")
+    # --storage: quantized features become codes + a `<name>.scale` array (cache/quantize.py)
+    features = apply_storage(features, parse_storage_option(job.storage))
 
     units = []
     for d, info in enumerate(infos):
@@ -487,10 +497,10 @@ class Extractor:
         for enc in self.encoders:
             want = store.layout.features[enc.name]
             got = [enc.width, str(enc.out_dtype).removeprefix("torch.")]
-            if [want.shape[-1], want.logical_dtype] != got:
+            if [want.tensor_shape[-1], want.tensor_dtype] != got:  # quantized: what dequantizes
                 raise UserError(
                     f"{store.path}: encoder {enc.name} gives width/dtype {got}, the store holds "
-                    f"{[want.shape[-1], want.logical_dtype]}; use the settings the store was made with"
+                    f"{[want.tensor_shape[-1], want.tensor_dtype]}; use the settings the store was made with"
                 )
 
         self.features = set(store.layout.features)
@@ -565,7 +575,7 @@ def _extract(job: ExtractJob, store: CacheStore, extractor: Extractor, c: _Claim
     pending: deque[tuple[Future, int]] = deque()  # (write, bytes) not known to be done, oldest first
 
     def sink(name: str, lo: int, block: np.ndarray) -> None:
-        writes.append(extractor.io.submit(writer.write, name, lo, block))
+        writes.append(extractor.io.submit(_write_block, store, writer, name, lo, block))
         pending.append((writes[-1], block.nbytes))
         queued = sum(n for _, n in pending)
         while queued > MAX_PENDING_WRITE_BYTES:  # bound the bytes waiting in memory
@@ -589,6 +599,16 @@ def _extract(job: ExtractJob, store: CacheStore, extractor: Extractor, c: _Claim
         wait(writes)
         return extractor.io.submit(_fail, job, store, writer, c, err)
     return extractor.io.submit(_commit, job, store, writer, c, arrays, writes, timings)
+
+
+def _write_block(store: CacheStore, writer, name: str, lo: int, block: np.ndarray) -> None:
+    """I/O thread: one encoded block into the unit's arrays; a quantized feature is quantized
+    here (numpy, off the encoder thread) and written as codes and scales (cache/quantize.py)."""
+    specs = store.layout.features
+    spec = specs[name]
+    logical = spec.decoded_dtype or spec.logical_dtype
+    for feature, values in quantize_block(specs, name, block, logical).items():
+        writer.write(feature, lo, values)
 
 
 def _commit(job, store, writer, c: _Claimed, arrays, writes: list[Future], timings) -> UnitResult:

@@ -65,7 +65,11 @@ def codec_chain(codecs: Any) -> tuple[bool, bool]:
     from zarr.codecs import BloscCodec, BytesCodec, Crc32cCodec
 
     codecs = list(codecs)
-    plain = bool(codecs) and isinstance(codecs[0], BytesCodec) and codecs[0].endian.value == "little"
+    # zarr's bytes codec has no endianness for 1-byte dtypes (quantized codes)
+    endian = getattr(codecs[0], "endian", None) if codecs else None
+    plain = (
+        bool(codecs) and isinstance(codecs[0], BytesCodec) and (endian is None or endian.value == "little")
+    )
     checksummed = plain and len(codecs) > 1 and isinstance(codecs[-1], Crc32cCodec)
     rest = codecs[1 : len(codecs) - checksummed] if plain else codecs
     compressed = plain and len(rest) == 1 and isinstance(rest[0], BloscCodec)

@@ -23,6 +23,12 @@ part of every episode is drawn `repeat` times as often. Rank `r`
 of `W` takes batch `k` = positions `[(k·W + r)·B, (k·W + r + 1)·B)`, so ranks are disjoint and
 together cover every epoch. `state_dict()` is just the next batch index: resume is exact.
 
+Quantized features (`extract --storage`, cache/quantize.py) are read as their int8 codes and
+`<name>.scale` scales, stacked into a batch like any other, then dequantized: here on the CPU
+by default, or, with `dequantize=False`, handed out as `quantize.Quantized` (codes + scales) for
+the trainer to move to its device and dequantize there (`training.loop.to_device`), so only a
+quarter (int8, fp8) or an eighth (int4) of the bytes cross to the GPU.
+
     loader = CacheLoader(["cache.zarr"], aux=["vjepa2"], batch_size=32, seed=0)
     batch = next(iter(loader))   # dict keyed by schemas.keys (B_STATE, B_ACTION, B_AUX, ...)
 """
@@ -37,6 +43,7 @@ from typing import Any
 
 import numpy as np
 
+from pvi_pipeline.cache.quantize import Quantized, scale_name, torch_dtype
 from pvi_pipeline.cache.store import CacheStore
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas import keys
@@ -75,6 +82,25 @@ def check_env_state(stores: list[CacheStore], why: str = "low-dim mode (--env-st
     return first.env_state_dim
 
 
+def _check_storage(sources: list[_Source]) -> None:
+    """Caches read into one batch must store each quantized feature the same way (a batch stacks
+    their codes and scales): UserError naming the two caches otherwise."""
+    first = sources[0]
+    for s in sources[1:]:
+        for name, spec in first.specs.items():
+            other = s.specs[name]
+            if (spec.quantized or other.quantized) and (spec.storage, spec.shape, spec.tensor_dtype) != (
+                other.storage,
+                other.shape,
+                other.tensor_dtype,
+            ):
+                raise UserError(
+                    f"{s.store.path}: '{name}' is stored as {other.storage} {other.tensor_dtype}, "
+                    f"{first.store.path}'s as {spec.storage} {spec.tensor_dtype}; caches trained together "
+                    "need one storage type per feature (extract them with the same --storage)"
+                )
+
+
 class _Source:
     """One cache: small features in RAM, lazily opened large-feature arrays."""
 
@@ -88,7 +114,7 @@ class _Source:
         feats = self.store.layout.features
         missing = [a for a in aux if a not in feats or feats[a].source != "encoder"]
         if missing:
-            have = sorted(n for n, f in feats.items() if f.source == "encoder")
+            have = sorted(n for n, f in feats.items() if f.source == "encoder" and f.storage != "scale")
             raise UserError(
                 f"{path}: cache has no encoder feature {missing}; it holds {have}. "
                 "Re-extract with --encoder for it, or train with --aux among those."
@@ -127,6 +153,9 @@ class _Source:
             ram[ENV_STATE_FEATURE] = normalize(ram[ENV_STATE_FEATURE], stats).astype(np.float32)
         self.ram = ram
         self.logical = {n: feats[n].logical_dtype for n in self.large}
+        self.specs = {n: feats[n] for n in self.large}
+        # what each sample read gives: the large features, and the scales of quantized ones
+        self.reads = [r for n in self.large for r in [n, *[scale_name(n)] * feats[n].quantized]]
         self._arrays: dict[tuple[str, int], Any] = {}
         self.set_focus(None)
 
@@ -170,7 +199,7 @@ class _Source:
         UserError naming the cache, file, unit, episode and sample (CacheStore.read_sample)."""
         unit, row = int(self.sample_unit[i]), int(self.sample_row[i])
         out = {}
-        for name in self.large:
+        for name in self.reads:  # a quantized feature: its codes, then its scales
             arr = self._arrays.get((name, unit))
             if arr is None:
                 arr = self._arrays.setdefault((name, unit), self.store.open_array(name, self.units[unit]))
@@ -191,11 +220,14 @@ class CacheLoader:
                 all of the same width)
     focus:      (start, end, repeat): draw the samples anchored at frames [start, end) `repeat`
                 times as often (e.g. the steps where a memory task's decision is made)
+    dequantize: quantized features (extract --storage) dequantized on the CPU here (True), or
+                handed out as `quantize.Quantized` for the caller to move and dequantize (False)
 
     Batch (torch tensors): state [B, S] f32, action [B, H, A] f32 (both normalized to [-1, 1]),
     with env_state environment_state [B, E] f32 (normalized the same way),
     action_mask [B, H] bool, vl_embs [B, S_vl, D], vl_mask [B, S_vl] bool,
-    aux {name: [B, N, d_E]} (bf16 caches give bf16 tensors), embodiment_id / task_index /
+    aux {name: [B, N, d_E]} (bf16 caches give bf16 tensors; quantized ones their encoder's dtype,
+    or Quantized with dequantize=False), embodiment_id / task_index /
     episode_index / frame_index [B] long.
     """
 
@@ -215,6 +247,7 @@ class CacheLoader:
         embodiment_id: int = 0,
         env_state: bool = False,
         focus: tuple[int, int, int] | None = None,
+        dequantize: bool = True,
     ):
         if isinstance(paths, (str, Path)):
             paths = [paths]
@@ -230,6 +263,8 @@ class CacheLoader:
             source.set_focus(focus)
         if env_state:
             check_env_state([s.store for s in self.sources])
+        _check_storage(self.sources)
+        self.dequantize = dequantize
         self.aux = list(aux)
         self.with_vlm = with_vlm
         self.env_state = env_state
@@ -358,10 +393,16 @@ class CacheLoader:
             keys.B_EPISODE_INDEX: torch.from_numpy(small("episode_index").astype(np.int64)),
             keys.B_FRAME_INDEX: torch.from_numpy(small("frame_index").astype(np.int64)),
         }
-        logical = self.sources[0].logical
+        logical, specs = self.sources[0].logical, self.sources[0].specs
         for name in self.large_features:
             stacked = np.stack([s[name] for s in large])
-            tensor = to_torch(stacked, logical[name])
+            spec = specs[name]
+            if spec.quantized:  # codes + scales stacked, then dequantized (here, or on the device)
+                scales = torch.from_numpy(np.stack([s[scale_name(name)] for s in large]))
+                q = Quantized(torch.from_numpy(stacked), scales, spec.storage, torch_dtype(spec.tensor_dtype))
+                tensor = q.dequantize() if self.dequantize else q
+            else:
+                tensor = to_torch(stacked, logical[name])
             if name == VLM_FEATURE:
                 out[keys.B_VL_EMBS] = tensor
             else:

@@ -77,7 +77,10 @@ def read_samples(store, names: list[str], units: np.ndarray, rows: np.ndarray):
     """({name: float32 [n, ...]}, order): the cached rows (units[i], rows[i]) of each feature, read
     one unit at a time (large features: sample by sample); row j of every array is sample
     order[j]."""
+    import torch
+
     from pvi_pipeline.cache.loader import to_torch
+    from pvi_pipeline.cache.quantize import dequantize, scale_name
 
     logical = {n: store.layout.features[n].logical_dtype for n in names if n in store.layout.features}
     out = {name: [] for name in names}
@@ -86,12 +89,17 @@ def read_samples(store, names: list[str], units: np.ndarray, rows: np.ndarray):
         mine = np.flatnonzero(units == unit)
         order.append(mine)
         for name in names:  # checked reads: a damaged chunk file is a UserError naming it
-            if store.layout.features[name].large:
+            spec = store.layout.features[name]
+            if spec.large:
                 array = store.open_array(name, unit)
                 values = np.stack([store.read_sample(name, unit, int(r), array) for r in rows[mine]])
             else:
                 values = store.read_unit(unit, [name])[name][rows[mine]]
-            if name in logical:
+            if spec.quantized:  # codes and their scales -> the values
+                scales = np.stack([store.read_sample(scale_name(name), unit, int(r)) for r in rows[mine]])
+                codes = torch.from_numpy(np.ascontiguousarray(values))
+                values = dequantize(codes, torch.from_numpy(scales), spec.storage, torch.float32).numpy()
+            elif name in logical:
                 values = to_torch(np.ascontiguousarray(values), logical[name]).float().numpy()
             out[name].append(np.asarray(values, dtype=np.float32))
     return {name: np.concatenate(parts) for name, parts in out.items()}, np.concatenate(order)

@@ -72,6 +72,7 @@ def store_status(path: str | os.PathLike) -> str:
         f"(of {len(units)}){f'; {len(stale)} stale leases' if stale else ''}",
         f"samples: {samples_done} / {samples_all} committed; {human_bytes(disk)} on disk"
         + (f" ({human_bytes(disk / samples_done)} per sample)" if samples_done else ""),
+        storage_line(store.layout),
         checksum_line(store.layout),
         files_line(store.layout, units),
     ]
@@ -109,10 +110,20 @@ def large_files(layout: CacheLayout, units: list[UnitSpec]) -> int:
     return large * sum(-(-u.num_samples // per) if per else u.num_samples for u in units)
 
 
+def storage_line(layout: CacheLayout) -> str:
+    """How the large features' values are stored (quantized: codes + scales, cache/quantize.py)."""
+    quantized = [f"{n} {f.storage} -> {f.decoded_dtype}" for n, f in layout.features.items() if f.quantized]
+    return "storage: " + (", ".join(quantized) or "plain (the encoders' dtypes)")
+
+
 def files_line(layout: CacheLayout, units: list[UnitSpec]) -> str:
     n = sum(u.num_samples for u in units)
     files = large_files(layout, units)
-    how = f"up to {layout.shard_samples} samples per shard file" if layout.shard_samples else "one file per sample"
+    how = (
+        f"up to {layout.shard_samples} samples per shard file"
+        if layout.shard_samples
+        else "one file per sample"
+    )
     rate = f", {1000 * files / n:.1f} per 1000 samples" if n else ""
     return f"large-feature files: {files} ({how}{rate})"
 
@@ -179,7 +190,8 @@ def plan_text(layout: CacheLayout, units: list[UnitSpec], samples_per_s: float =
     ]
     for name, f in sorted(layout.features.items(), key=lambda kv: -kv[1].bytes_per_sample):
         lines.append(
-            f"  {name:<14} {f.logical_dtype:<9} {str(f.shape):<18} {human_bytes(f.bytes_per_sample):>10}"
+            f"  {name:<14} {f.storage if f.quantized else f.logical_dtype:<9} {str(f.shape):<18} "
+            f"{human_bytes(f.bytes_per_sample):>10}"
             f"   {_files_of(layout, f.large)}"
         )
     lines += [
@@ -187,6 +199,7 @@ def plan_text(layout: CacheLayout, units: list[UnitSpec], samples_per_s: float =
         f"total: {human_bytes(per * n)} uncompressed"
         + (" (blosc-zstd1 saves ~1.2x fp16 / ~1.4-1.8x bf16)" if layout.compress else ""),
         f"a trainer reading {samples_per_s:.0f} samples/s needs {human_bytes(per * samples_per_s)}/s of random reads",
+        storage_line(layout),
         checksum_line(layout) + (" (4 B per sample)" if layout.checksum == "crc32c" else ""),
         files_line(layout, units),
         "shrink options: --anchor-stride K divides samples by K; --pool P divides spatial tokens by P^2;"

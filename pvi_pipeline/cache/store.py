@@ -209,7 +209,13 @@ class CacheStore:
 
     @property
     def features(self) -> dict[str, tuple[tuple[int, ...], str]]:
-        return {n: (tuple(f.shape), f.logical_dtype) for n, f in self.layout.features.items()}
+        """name -> (per-sample shape, dtype) of what the loader hands out: a quantized feature's
+        dequantized shape and dtype; its scales array is not listed (cache/quantize.py)."""
+        return {
+            n: (tuple(f.tensor_shape), f.tensor_dtype)
+            for n, f in self.layout.features.items()
+            if f.storage != "scale"
+        }
 
     @property
     def env_state_dim(self) -> int:
@@ -518,7 +524,9 @@ class UnitWriter:
             per_shard = self.store.layout.shard_samples
             # small features: the whole episode in one shard file, written in one call; large
             # ones: `shard_samples` samples per shard file (or a file each), written directly
-            shards = shape if not spec.large else (min(per_shard, shape[0]), *spec.shape) if per_shard else None
+            shards = (
+                shape if not spec.large else (min(per_shard, shape[0]), *spec.shape) if per_shard else None
+            )
             tmp = self.store.path / name / f".tmp-{array_name(self.unit.id)}-{uuid.uuid4().hex[:12]}"
             self.tmps[name] = tmp
             self._arrays[name] = zarr.create_array(

@@ -12,6 +12,7 @@ from pvi_pipeline.schemas.cache import (
     ENV_STATE_FEATURE,
     NEW_STORE_CHECKSUM,
     NEW_STORE_SHARD_SAMPLES,
+    SCALE_STORAGE,
     CacheLayout,
     Checksum,
     DatasetRef,
@@ -29,11 +30,12 @@ def synthetic_layout(
     env_state_dim: int = 0,
     checksum: Checksum = NEW_STORE_CHECKSUM,
     shard_samples: int = NEW_STORE_SHARD_SAMPLES,
+    storage: str = "",
 ) -> CacheLayout:
     """aux: encoder name -> ((N, d_E), logical dtype); vlm: ((S, D), logical dtype);
     env_state_dim > 0 adds the optional `environment_state` [E] array; checksum "none": the
     codec chain of stores made before chunk checksums; shard_samples 0: one chunk file per sample
-    (stores made before shards)."""
+    (stores made before shards); storage: `extract --storage` (e.g. "int8", "vjepa2=int4")."""
     aux = aux if aux is not None else {"vjepa2": ((12, 8), "bfloat16")}
     features = {n: feature_spec_for(n, shape, dt, "encoder") for n, (shape, dt) in aux.items()}
     (s, d), vdt = vlm
@@ -51,6 +53,10 @@ def synthetic_layout(
         small[ENV_STATE_FEATURE] = ((env_state_dim,), "float32")
     for n, (shape, dt) in small.items():
         features[n] = feature_spec_for(n, shape, dt, "data")
+    if storage:
+        from pvi_pipeline.cache.quantize import apply_storage, parse_storage_option
+
+        features = apply_storage(features, parse_storage_option(storage))
     return CacheLayout(
         datasets=[
             DatasetRef(
@@ -76,20 +82,22 @@ def synthetic_units(num_episodes: int, lengths: list[int] | None = None) -> list
 
 
 def synthetic_arrays(layout: CacheLayout, unit: UnitSpec, seed: int = 0) -> dict[str, np.ndarray]:
-    """Deterministic per-unit arrays in the stored dtypes (bf16 features as uint16 bits)."""
+    """Deterministic per-unit arrays in the stored dtypes (bf16 features as uint16 bits;
+    quantized features drawn as their encoder's values, then quantized)."""
     import torch
+
+    from pvi_pipeline.cache.quantize import encode_arrays
 
     rng = np.random.default_rng([seed, unit.dataset_index, unit.episode_index])
     n = unit.num_samples
     out: dict[str, np.ndarray] = {}
     for name, spec in layout.features.items():
-        shape = (n, *spec.shape)
-        if spec.source != "data":
-            x = rng.standard_normal(shape).astype(np.float32) * 3
-            if spec.logical_dtype == "bfloat16":
+        if spec.source != "data" and spec.storage != SCALE_STORAGE:
+            x = rng.standard_normal((n, *spec.tensor_shape)).astype(np.float32) * 3
+            if spec.tensor_dtype == "bfloat16":
                 out[name] = torch.from_numpy(x).to(torch.bfloat16).view(torch.int16).numpy().view(np.uint16)
             else:
-                out[name] = x.astype(spec.dtype)
+                out[name] = x.astype(spec.tensor_dtype)
     out["state"] = rng.uniform(-2, 2, (n, STATE_DIM)).astype(np.float32)
     out["action"] = rng.uniform(-2, 2, (n, ACTION_HORIZON, ACTION_DIM)).astype(np.float32)
     out["action_mask"] = np.arange(ACTION_HORIZON)[None, :] < (n - np.arange(n))[:, None]
@@ -100,7 +108,7 @@ def synthetic_arrays(layout: CacheLayout, unit: UnitSpec, seed: int = 0) -> dict
     if ENV_STATE_FEATURE in layout.features:  # drawn last: the other arrays stay as they were
         out[ENV_STATE_FEATURE] = rng.uniform(-1, 3, (n, *layout.features[ENV_STATE_FEATURE].shape))
         out[ENV_STATE_FEATURE] = out[ENV_STATE_FEATURE].astype(np.float32)
-    return out
+    return encode_arrays(layout.features, out)
 
 
 def make_synthetic_store(

@@ -201,6 +201,7 @@ class RunPolicy:
         self.action_steps, self.sample_steps, self.ensemble = action_steps, sample_steps, ensemble
         self.name, self.device = name, torch.device(device)
         self.plan_s: list[float] = []  # wall time of each planning call (encoders + sampling)
+        self.storage: dict[str, str] = {}  # feature -> quantized storage of the training cache
 
     @classmethod
     def from_run(
@@ -235,6 +236,7 @@ class RunPolicy:
             device=device,
         )
         policy.env_state_dim = int(run.config["head"].get("env_state_dim", 0))
+        policy.storage = dict(run.config.get("storage") or {})
         policy.checkpoint = run.checkpoint.identity()  # {"step", "weights_sha256"}
         return policy
 
@@ -258,6 +260,7 @@ class RunPolicy:
             device=str(self.device),
         )
         other.env_state_dim = self.env_state_dim
+        other.storage = self.storage
         other.checkpoint = self.checkpoint
         return other
 
@@ -322,6 +325,10 @@ class RunPolicy:
         feats = online_features(
             self.history, t, self.encoders, self.vlm, self.window, obs["instruction"], timing=timing
         )
+        for name, storage in self.storage.items():  # what the cache gave the policy in training
+            from pvi_pipeline.cache.quantize import roundtrip
+
+            feats[name] = roundtrip(feats[name], storage)
         state = normalize(np.asarray(obs["state"], dtype=np.float32)[None], self.stats["state"])  # [1, S]
         batch = {
             keys.B_STATE: torch.as_tensor(np.asarray(state, dtype=np.float32), device=self.device),

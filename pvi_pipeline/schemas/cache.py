@@ -3,7 +3,7 @@
 A `CacheLayout` is written into the root attributes of `cache.zarr/` by the coordinator, once,
 before any worker starts; workers and readers only read it. The fingerprint hashes everything
 that decides the bytes of a sample (datasets, encoder and VLM specs, window spec, anchor stride,
-shrink options, stored dtypes and codecs), so a re-run with other settings is refused instead of
+shrink options, stored dtypes, storage types and codecs), so a re-run with other settings is refused instead of
 mixing two kinds of sample in one store. See `docs/cache_format.md`.
 """
 
@@ -28,6 +28,11 @@ NEW_STORE_CHECKSUM: Checksum = "crc32c"
 # samples of one unit, read one sample at a time through the shard index). 0: one chunk file per
 # sample, the layout of stores made before shards (their root attributes have no "shard_samples").
 NEW_STORE_SHARD_SAMPLES = 256
+
+# FeatureSpec.storage of a feature stored as its values (every store made before quantized
+# storage; left out of the fingerprint) and of the scales array of a quantized feature.
+PLAIN_STORAGE = "plain"
+SCALE_STORAGE = "scale"
 
 
 # Names of the small per-sample arrays every store has (besides encoder and VLM features).
@@ -59,6 +64,14 @@ class FeatureSpec(_Strict):
     logical_dtype: str = Field(description="dtype the reader hands out, e.g. 'bfloat16'")
     large: bool = Field(description="True: one chunk file per sample; False: one shard per episode")
     source: Literal["encoder", "vlm", "data"] = "data"
+    # How the values are stored (cache/quantize.py): "plain" (the values in `dtype`, what every
+    # store made before quantized storage holds), "int8" (one scale per token), "int8-g<G>",
+    # "fp8-e4m3", "int4-g<G>" (per token and group of G channels; int4 packs two values in a
+    # byte, so `shape` is [N, D/2]), and "scale" for the scales array `<X>.scale` of a quantized
+    # feature X. Quantized features have dtype and logical_dtype "int8" (read_sample hands out
+    # the codes), and `decoded_dtype` the dtype the loader dequantizes them to.
+    storage: str = Field(PLAIN_STORAGE, description="plain, int8[-g<G>], fp8-e4m3, int4-g<G>, scale")
+    decoded_dtype: str | None = Field(None, description="quantized: the dtype the loader hands out")
 
     @property
     def bytes_per_sample(self) -> int:
@@ -66,6 +79,23 @@ class FeatureSpec(_Strict):
         for d in self.shape:
             n *= d
         return n * _ITEMSIZE[self.logical_dtype]
+
+    @property
+    def quantized(self) -> bool:
+        """True for a feature stored as codes plus a `<name>.scale` array."""
+        return self.storage not in (PLAIN_STORAGE, SCALE_STORAGE)
+
+    @property
+    def tensor_shape(self) -> list[int]:
+        """Per-sample shape of what the loader hands out (int4: two channels per stored byte)."""
+        if self.storage.startswith("int4"):
+            return [*self.shape[:-1], 2 * self.shape[-1]]
+        return list(self.shape)
+
+    @property
+    def tensor_dtype(self) -> str:
+        """The dtype the loader hands out (a quantized feature's dequantized dtype)."""
+        return self.decoded_dtype or self.logical_dtype
 
 
 _ITEMSIZE = {
@@ -78,6 +108,7 @@ _ITEMSIZE = {
     "int32": 4,
     "uint16": 2,
     "uint8": 1,
+    "int8": 1,
 }
 
 
@@ -147,7 +178,8 @@ class CacheLayout(_Strict):
 
     def identity_dict(self, with_roots: bool = False) -> dict[str, Any]:
         """The layout as the fingerprint sees it (location fields dropped; "checksum" and
-        "shard_samples" only where set, so stores made before them keep their fingerprint)."""
+        "shard_samples" only where set, and a feature's "storage" / "decoded_dtype" only where it is
+        quantized, so stores made before them keep their fingerprint)."""
         d = self.model_dump(mode="json")
         if d["checksum"] == "none":
             d.pop("checksum")
@@ -155,6 +187,11 @@ class CacheLayout(_Strict):
             d.pop("shard_samples")
         for spec in [*d["encoders"].values(), d["vlm"]]:
             spec.pop("checkpoint", None)
+        for feature in d["features"].values():  # plain storage: the JSON of stores made before it
+            if feature.get("storage") == PLAIN_STORAGE:
+                feature.pop("storage")
+            if feature.get("decoded_dtype") is None:
+                feature.pop("decoded_dtype", None)
         if not with_roots:
             for ds in d["datasets"]:
                 ds.pop("root", None)

@@ -223,6 +223,10 @@ class RunRecord(_Strict):
     base: BaseRef
     vlm: dict  # VLM spec of the cache
     encoders: dict[str, dict]  # encoder specs used for aux, from the cache
+    # quantized storage (extract --storage) of the features the policy reads, by feature name
+    # (aux names, vl_embs); eval passes its online features through the same quantization.
+    # Empty: plain storage (every run from before quantized storage).
+    storage: dict[str, str] = Field(default_factory=dict)
     window: dict  # window spec of the cache
     stats: (
         dict  # {"state": {...}, "action": {...}} (+ "environment_state" in low-dim mode) of the (first) cache

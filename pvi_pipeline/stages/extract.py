@@ -4,6 +4,8 @@
     pvi-pipeline extract ... --workers 2                      # local processes
     pvi-pipeline extract ... --scheduler tcp://head:8786      # a running Dask cluster
     pvi-pipeline extract --dataset D --out S --encoder vjepa2-vitg-384 --frames 8 --dry-run
+    pvi-pipeline extract ... --storage int8                   # int8 codes + a scale per token
+    pvi-pipeline extract ... --storage vjepa2=int4,vl_embs=int8
 
 Idempotent: re-running the same command skips committed episodes, redoes partial ones and
 leaves no temp files; several such processes (on several machines) can share one store. A store
@@ -101,6 +103,18 @@ def command(
         help="Blosc-zstd level 1 + shuffle on large features (smaller files, slower reads).",
         rich_help_panel=_SAMPLES,
     ),
+    storage: str = typer.Option(
+        "native",
+        "--storage",
+        help="How large features are stored: one type for all (--storage int8) or per feature "
+        "(--storage vjepa2=int4,vl_embs=int8). native: the encoder's dtype, exact (fp32 4 B, "
+        "bf16 2 B per value). int8: 1 B per value + a float16 scale per token, error <= "
+        "max|x_token|/254. int8-gN (e.g. int8-g128): a scale per N channels. fp8: float8 e4m3, 1 B + a scale per "
+        "token, error <= |x|/16. int4: 0.5 B + a scale per 32 channels (int4-gN: per N), error <= "
+        "max|x_group|/14. The loader dequantizes each batch (on the GPU when training there); "
+        "--dry-run shows the bytes. Layout: docs/cache_format.md.",
+        rich_help_panel=_SAMPLES,
+    ),
     device: str = typer.Option(
         "cpu", "--device", help="Device for the encoders (cpu, cuda, cuda:1).", rich_help_panel=_COMPUTE
     ),
@@ -165,6 +179,7 @@ def command(
             device=device,
             batch_size=batch_size,
             torch_threads=threads,
+            storage=_storage_option(storage),
         )
     except ValidationError as err:
         raise options_error("extract", err) from None
@@ -229,6 +244,18 @@ def run(
     store.sweep_litter()
     text, failed = ex.summarize(store, results, time.perf_counter() - start)
     return notes + text, failed
+
+
+def _storage_option(text: str) -> str:
+    """--storage as ExtractJob keeps it: "" for the default (plain), else the canonical items
+    ("int8", "vjepa2=int4-g32,vl_embs=int8"); a bad type is a UserError here."""
+    from pvi_pipeline.cache.quantize import parse_storage_option
+    from pvi_pipeline.schemas.cache import PLAIN_STORAGE
+
+    choice = parse_storage_option(text)
+    if choice.get("*", PLAIN_STORAGE) == PLAIN_STORAGE:  # plain is the default: leave it unsaid
+        choice = {k: v for k, v in choice.items() if v != PLAIN_STORAGE}
+    return ",".join(v if k == "*" else f"{k}={v}" for k, v in choice.items())
 
 
 def check_names(job) -> None:

@@ -57,13 +57,18 @@ class LoopResult:
 
 
 def to_device(batch: dict, device: torch.device) -> dict:
-    """Move a (possibly nested) batch dict of tensors to `device`."""
+    """Move a (possibly nested) batch dict of tensors to `device`. A quantized feature
+    (`cache.quantize.Quantized`: int8 codes + scales) moves as such and is dequantized there."""
+    from pvi_pipeline.cache.quantize import Quantized
+
     out = {}
     for k, v in batch.items():
         if isinstance(v, dict):
             out[k] = to_device(v, device)
         elif isinstance(v, torch.Tensor):
             out[k] = v.to(device, non_blocking=True)
+        elif isinstance(v, Quantized):
+            out[k] = v.to(device, non_blocking=True).dequantize()
         else:
             out[k] = v
     return out

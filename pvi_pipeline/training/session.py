@@ -383,6 +383,11 @@ def prepare(cfg: TrainConfig, world_size: int = 1) -> Prepared:
         base=base_ref,
         vlm=first.vlm,
         encoders={a: first.encoders[a] for a in aux},
+        storage={
+            n: f.storage
+            for n, f in first.layout.features.items()
+            if f.quantized and (n in aux or n == VLM_FEATURE)
+        },
         window=first.window,
         stats=stats,
         world_size=world_size,
@@ -532,8 +537,17 @@ def build_policy(cfg: TrainConfig, prepared: Prepared, rank: int, device: torch.
     return Built(policy, head, trainable, save)
 
 
-def make_loader(cfg: TrainConfig, record: RunRecord, info: distributed.DistInfo, background: bool = True):
-    """This rank's share of each global batch from the caches; assembled on a background thread."""
+def make_loader(
+    cfg: TrainConfig,
+    record: RunRecord,
+    info: distributed.DistInfo,
+    background: bool = True,
+    dequantize: bool = False,
+):
+    """This rank's share of each global batch from the caches; assembled on a background thread.
+    Quantized features (extract --storage): dequantized by the loader on that thread with
+    `dequantize`, else on the training device by `loop.to_device` (for a GPU: a quarter or an
+    eighth of the bytes cross to it)."""
     from pvi_pipeline.cache import CacheLoader
     from pvi_pipeline.training.prefetch import BackgroundBatches
 
@@ -547,6 +561,7 @@ def make_loader(cfg: TrainConfig, record: RunRecord, info: distributed.DistInfo,
         weights=cfg.task_weights,
         env_state=bool(record.head.get("env_state_dim", 0) or record.head.get("env_state_estimate", 0)),
         focus=(*cfg.focus_frames, cfg.focus_repeat) if cfg.focus_frames else None,
+        dequantize=dequantize,
     )
     return BackgroundBatches(loader) if background else loader
 
@@ -673,7 +688,7 @@ def _train_owned(
             resume_from = newest_resumable(out / "checkpoints")  # None: killed before the first one
 
         built = build_policy(cfg, prepared, info.rank, dev)
-        loader = make_loader(cfg, record, info)
+        loader = make_loader(cfg, record, info, dequantize=dev.type == "cpu")  # GPU: in to_device
         if progress and info.is_main:
             from pvi_pipeline.training.summary import run_summary
 
