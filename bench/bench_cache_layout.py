@@ -64,7 +64,12 @@ def measure(work: Path, size: str, setting: str, workers: int, seed: int) -> dic
     aux = {"vjepa2": ((tokens // keep, width), dtype)}
     plain = synthetic_layout(num_episodes=spec["units"], aux=aux, vlm=spec["vlm"], shard_samples=shard)
     layout = synthetic_layout(
-        num_episodes=spec["units"], aux=aux, vlm=spec["vlm"], shard_samples=shard, compress=compress, storage=storage
+        num_episodes=spec["units"],
+        aux=aux,
+        vlm=spec["vlm"],
+        shard_samples=shard,
+        compress=compress,
+        storage=storage,
     )
     units = synthetic_units(spec["units"], [spec["length"]] * spec["units"])
     stats = {
@@ -133,7 +138,9 @@ def main() -> None:
         for size in args.sizes:
             for setting in args.settings:
                 try:
-                    runs = [measure(work, size, setting, args.workers, args.seed + i) for i in range(args.repeats)]
+                    runs = [
+                        measure(work, size, setting, args.workers, args.seed + i) for i in range(args.repeats)
+                    ]
                 except UserError as err:  # e.g. groups of 128 channels in a 64-wide feature
                     print(f"| {size} | {setting} | n/a: {err} | | | | |", flush=True)
                     continue

@@ -235,3 +235,20 @@ def test_a_store_made_before_shards_keeps_its_fingerprint_and_layout(tmp_path):
     assert np.array_equal(
         again.read_unit(unit.id, ["vjepa2"])["vjepa2"], synthetic_arrays(again.layout, unit)["vjepa2"]
     )
+
+
+@pytest.mark.parametrize("shard", [0, 3])
+def test_extract_shard_samples_sets_the_files_and_status_says_so(tmp_path, capsys, shard):
+    from _extract_fixtures import make_dataset
+
+    dataset = make_dataset(tmp_path / "ds", episodes=1, length=7)
+    out = tmp_path / "c.zarr"
+    argv = ["extract", "--dataset", str(dataset), "--out", str(out), "--vlm", "none", "--frames", "2"]
+    assert cli.run([*argv, "--shard-samples", str(shard)]) == 0
+    files = sorted(f for f in os.listdir(out / "vjepa2" / "ep_00_000000") if f != "zarr.json")
+    assert len(files) == (7 if shard == 0 else 3)  # 7 samples: a file each, or ceil(7 / 3)
+    capsys.readouterr()
+    assert cli.run(["status", str(out)]) == 0
+    text = capsys.readouterr().out
+    how = "one file per sample" if shard == 0 else "up to 3 samples per shard file"
+    assert f"large-feature files: {len(files)} ({how}" in text, text

@@ -28,6 +28,9 @@ def _job(ds, out, **kw) -> ExtractJob:
         frames=2,
         anchor_stride=2,
         batch_size=8,
+        # units of 4-5 samples in 2-3 shard files each: the kill, resume and concurrent-worker
+        # tests below run on a sharded layout whose shards fill across encoder batches
+        shard_samples=2,
     )
     return ExtractJob(**(base | kw))
 

@@ -36,6 +36,7 @@ from pvi_pipeline.cache.store import CacheStore, LeaseLost, feature_spec_for
 from pvi_pipeline.errors import UserError
 from pvi_pipeline.schemas.cache import (
     ENV_STATE_FEATURE,
+    NEW_STORE_SHARD_SAMPLES,
     VLM_FEATURE,
     CacheLayout,
     DatasetRef,
@@ -72,9 +73,15 @@ class ExtractJob(BaseModel):
         "or 'vjepa2=int4,vl_embs=int8'; empty: the encoders' dtypes (plain)",
     )
 
+    shard_samples: int = Field(
+        NEW_STORE_SHARD_SAMPLES, ge=0, description="large features: samples per shard file"
+    )
+
     def key(self) -> str:
-        # "storage" only where set: jobs made before it keep their key (experiment cache names)
-        exclude = None if self.storage else {"storage"}
+        # "storage" and "shard_samples" only where set: jobs made before them keep their key
+        # (experiment cache names)
+        exclude = {"storage"} if not self.storage else set()
+        exclude |= {"shard_samples"} if self.shard_samples == NEW_STORE_SHARD_SAMPLES else set()
         return hashlib.sha256(self.model_dump_json(exclude=exclude).encode()).hexdigest()[:12]
 
 
@@ -251,6 +258,7 @@ def make_plan(job: ExtractJob, num_views: int | None = None, identities: bool | 
             anchor_stride=job.anchor_stride, spatial_pool=job.pool, last_tubelet_only=job.last_tubelet_only
         ),
         compress=job.compress,
+        shard_samples=job.shard_samples,
         features=features,
     )
     return Plan(layout, units, infos, unidentified, [env_note] if env_note else [])

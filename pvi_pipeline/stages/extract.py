@@ -21,6 +21,7 @@ import typer
 
 from pvi_pipeline.errors import PartialFailure, check_device, check_range, options_error
 from pvi_pipeline.paths import check_out_folder
+from pvi_pipeline.schemas.cache import NEW_STORE_SHARD_SAMPLES
 
 _DATA = "Input and output"
 _MODELS = "Models"
@@ -115,6 +116,13 @@ def command(
         "--dry-run shows the bytes. Layout: docs/cache_format.md.",
         rich_help_panel=_SAMPLES,
     ),
+    shard_samples: int = typer.Option(
+        NEW_STORE_SHARD_SAMPLES,
+        "--shard-samples",
+        help="Samples of one episode per shard file of each large feature (partial reads: a sample "
+        "read reads only its bytes); 0: one file per sample. A store keeps the layout it was made with.",
+        rich_help_panel=_SAMPLES,
+    ),
     device: str = typer.Option(
         "cpu", "--device", help="Device for the encoders (cpu, cuda, cuda:1).", rich_help_panel=_COMPUTE
     ),
@@ -180,6 +188,7 @@ def command(
             batch_size=batch_size,
             torch_threads=threads,
             storage=_storage_option(storage),
+            shard_samples=shard_samples,
         )
     except ValidationError as err:
         raise options_error("extract", err) from None
