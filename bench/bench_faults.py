@@ -413,11 +413,12 @@ class Campaign:
         self.runs.append(row)
         ok = "ok" if row.get("ok") else "FAILED"
         kill = row.get("kill") or {}
-        where = (
-            f" killed at {kill.get('killed_at_s')} s after {kill.get('markers_at_kill')} markers"
-            if kill
-            else ""
-        )
+        if "at_write" in kill:
+            where = f" killed at metadata write {kill['at_write']}"
+        elif kill:
+            where = f" killed at {kill.get('killed_at_s')} s after {kill.get('markers_at_kill')} markers"
+        else:
+            where = ""
         print(f"  [{ok}] {scenario} #{row.get('index')}{where}: {row.get('detail')}", flush=True)
         return row
 
@@ -578,7 +579,8 @@ class Campaign:
         for i in range(self.args.kills):
             path = self.out / "train-sigterm" / f"run-{i}"
             start = time.perf_counter()
-            k, delay = self.rng.randint(1, TRAIN_STEPS - 2), self.rng.uniform(0, 0.2)
+            # a step takes ~0.1 s: leave room for the signal to land before the last one
+            k, delay = self.rng.randint(1, TRAIN_STEPS - 5), self.rng.uniform(0, 0.2)
             proc = self.bench.start(f"train-sigterm-{i}", self.train_argv(path))
             kill = kill_at(self.bench, proc, lambda p=path: metric_rows(p), k, delay, sig=signal.SIGTERM)
             from pvi_pipeline.training.checkpoint import last_checkpoint
@@ -587,16 +589,21 @@ class Campaign:
             kill["checkpoint_after_term"] = ck.step if ck else None
             text = log_tail(proc.log_path, 4000)
             exit_ok = kill["rc_killed"] == 75 and "pre-empted" in text
+            # the signal landed after the last step: a finished run (rc 0, final checkpoint) is right
+            finished = kill["rc_killed"] == 0 and kill["checkpoint_after_term"] == TRAIN_STEPS
+            kill["signalled"] = kill.get("signalled", True) and not finished
             rerun = self.bench.run(f"train-sigterm-{i}-resume", self.train_argv(path) + ["--resume"])
             same, detail = (
                 compare_train(path, ref) if rerun["rc"] == 0 else (False, f"resume rc {rerun['rc']}")
             )
-            if not exit_ok:
+            if finished:
+                detail = f"finished all {TRAIN_STEPS} steps before the SIGTERM landed (rc 0); " + detail
+            elif not exit_ok:
                 detail = f"rc {kill['rc_killed']} after SIGTERM (expected 75, 'pre-empted'); " + detail
             else:
                 detail = f"exit 75 with a checkpoint at step {kill['checkpoint_after_term']}; " + detail
             self.record("train-sigterm", index=i, kill=kill, exit_75=exit_ok, rerun=rerun, identical=same,
-                        ok=exit_ok and same, detail=detail, wall_s=round(time.perf_counter() - start, 2))  # fmt: skip
+                        ok=(exit_ok or finished) and same, detail=detail, wall_s=round(time.perf_counter() - start, 2))  # fmt: skip
 
     # --- corruption: the stage after the damage must refuse it, by name ----------------------
 

@@ -395,6 +395,23 @@ def test_a_kill_at_each_write_of_finalize_is_healed_by_the_rerun(tmp_path, monke
         shutil.rmtree(out)
 
 
+def test_a_rerun_removes_the_lock_a_writer_killed_after_its_last_write_left(tmp_path, capsys):
+    """SIGKILL after finalize's last write, before the lock file is removed: the re-run has
+    nothing to write, and still leaves the folder as an uninterrupted run does. A live
+    writer's lock is never removed."""
+    from pvi_pipeline.data.lerobot_writer import lock_path, remove_stale_lock
+
+    out = _fake_demos(tmp_path / "d", 3)
+    lock = lock_path(out)
+    lock.write_text("")  # what the killed writer left
+    assert cli.run(_demos_args(out, 3, "--seed", "0")) == 0
+    assert not lock.exists()
+    with open(lock, "w") as held:  # a live writer (this process) holds it
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        assert not remove_stale_lock(out) and lock.exists()
+    assert remove_stale_lock(out) and not lock.exists()
+
+
 # ---------------------------------------------------------------------------- item 6
 
 

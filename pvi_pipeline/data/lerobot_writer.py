@@ -176,6 +176,35 @@ def _stream_files(root: Path) -> set[str]:
     return found
 
 
+def lock_path(root: Path) -> Path:
+    return Path(root) / fmt.WRITER_FILE.replace(".json", ".lock")
+
+
+def remove_stale_lock(root: Path) -> bool:
+    """Remove the writer lock file a killed writer left (nobody holds its flock); a live writer's
+    is kept. True if one was removed. Lets a re-run that has nothing to write leave the folder as
+    an uninterrupted run does."""
+    import fcntl
+
+    path = lock_path(root)
+    try:
+        handle = open(path, "r+")  # noqa: SIM115 (closed below)
+    except FileNotFoundError:
+        return False
+    with handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return False  # a live writer holds it
+        try:  # still the file we locked (a writer may have replaced it meanwhile)
+            if os.stat(path).st_ino != os.fstat(handle.fileno()).st_ino:
+                return False
+        except FileNotFoundError:
+            return False
+        path.unlink()  # removed while held, as LeRobotWriter.close does
+        return True
+
+
 def committed_records(root: str | Path) -> list[dict]:
     """The commit records of `root`'s episodes, in episode order, read without the writer lock
     (a commit record is written atomically, after its episode's files)."""
@@ -268,7 +297,7 @@ class LeRobotWriter:
 
     @property
     def _lock_path(self) -> Path:
-        return self.root / fmt.WRITER_FILE.replace(".json", ".lock")
+        return lock_path(self.root)
 
     def _load_commits(self) -> list[dict]:
         commits = sorted((self.root / fmt.COMMITS_DIR).glob("episode_*.json"))

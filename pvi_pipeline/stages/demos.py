@@ -189,6 +189,9 @@ def run(cfg: DemosConfig) -> Path:
     _check_seeds(cfg)
     _check_resume(cfg)
     if _finished(cfg):  # needs no writer lock, so a cooperating worker may pass while one holds it
+        from pvi_pipeline.data.lerobot_writer import remove_stale_lock
+
+        remove_stale_lock(out)  # a writer killed after its last metadata write left its lock file
         if cfg.preview:
             write_preview(out)
         return out
