@@ -324,8 +324,8 @@ def test_extract_continues_a_store_made_before_checksums(tmp_path, capsys, datas
     out = tmp_path / "old.zarr"
     argv = ["extract", "--dataset", str(dataset), "--out", str(out), "--vlm", "none", "--frames", "2"]
     with monkeypatch.context() as m:
-        m.setattr(extraction, "CacheLayout", functools.partial(CacheLayout, checksum="none", shard_samples=0))
-        assert cli.run(argv) == 0
+        m.setattr(extraction, "CacheLayout", functools.partial(CacheLayout, checksum="none"))
+        assert cli.run([*argv, "--shard-samples", "0"]) == 0  # and a file per sample, as then
     _drop_checksum_attribute(out)
     store = CacheStore.open(out)
     chunk = _chunk(store, "vjepa2", 2, "00_000001")
