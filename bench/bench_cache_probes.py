@@ -92,10 +92,18 @@ def main() -> None:
     cue = np.flatnonzero((frame >= CUE_STEPS[0]) & (frame < CUE_STEPS[1]))
     side = {int(e): cue_side(args.dataset, int(e)) for e in np.unique(episode[cue])}
     values, order = read_samples(store, [args.feature], units[cue], rows[cue])
-    probes["cue"] = (values[args.feature], np.array([side[int(e)] for e in episode[cue][order]]), episode[cue][order])
+    probes["cue"] = (
+        values[args.feature],
+        np.array([side[int(e)] for e in episode[cue][order]]),
+        episode[cue][order],
+    )
     early = np.flatnonzero(frame < POSITION_BEFORE)
     values, order = read_samples(store, [args.feature, "environment_state"], units[early], rows[early])
-    probes["cube x"] = (values[args.feature], values["environment_state"][:, x_index] * 100, episode[early][order])
+    probes["cube x"] = (
+        values[args.feature],
+        values["environment_state"][:, x_index] * 100,
+        episode[early][order],
+    )
 
     print(f"{args.cache}: {args.feature} tokens {grid} (views, time slots, rows, cols); "
           f"cue n = {len(cue)} anchors in steps {list(CUE_STEPS)}, cube x n = {len(early)} before step "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -77,6 +78,20 @@ from pvi_pipeline.cache.extraction import ExtractJob
 from pvi_pipeline.stages.extract import run
 run(ExtractJob.model_validate_json(sys.argv[1]), progress=False)
 """
+
+
+def test_relative_dataset_and_out_paths(tmp_path, dataset, reference, monkeypatch):
+    """As quickstart calls it: paths relative to the working directory (the stats once joined a
+    relative dataset root twice)."""
+    shutil.copytree(dataset, tmp_path / "ds")
+    monkeypatch.chdir(tmp_path)
+    text, failed = run(_job([Path("ds")], Path("rel.zarr")), progress=False)
+    assert failed == 0, text
+    ours = array_digests(tmp_path / "rel.zarr")
+    theirs = dict(reference[1])
+    ours.pop("zarr.json"), theirs.pop("zarr.json")  # the root attributes name the dataset's folder
+    assert ours == theirs
+    assert CacheStore.open(tmp_path / "rel.zarr").fingerprint == CacheStore.open(reference[0]).fingerprint
 
 
 def test_sigkill_then_rerun_is_byte_identical(tmp_path, dataset, reference):

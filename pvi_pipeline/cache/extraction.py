@@ -287,7 +287,7 @@ def dataset_stats(infos: list[Any], env_state: bool = False) -> dict[str, dict[s
     for info in infos:
         wanted = set(info.episodes)
         dims = {k: int(info.features.get(k, {}).get("shape", [0])[0]) for k in columns}
-        files = sorted({Path(info.root) / info.locations[e].data_path for e in wanted})
+        files = sorted({Path(info.locations[e].data_path) for e in wanted})  # under info.root already
         for path in files:
             try:
                 tasked = "task_index" in pq.read_schema(path).names  # optional: load_episode reads 0
