@@ -21,6 +21,7 @@ vjepa2-vitg-384 at 8 frames (6912 x 1408 bf16, 19.5 MB) and vlm-groot-n1.5 (896 
 from __future__ import annotations
 
 import argparse
+import itertools
 import shutil
 import tempfile
 import time
@@ -48,7 +49,15 @@ SETTINGS = {
 }
 
 
-def measure(work: Path, size: str, setting: str, workers: int, seed: int) -> dict:
+def measure(
+    work: Path,
+    size: str,
+    setting: str,
+    workers: int,
+    seed: int,
+    shard_samples: int | None,
+    length: int | None,
+) -> dict:
     import numpy as np
 
     from pvi_pipeline.cache.loader import CacheLoader
@@ -60,6 +69,8 @@ def measure(work: Path, size: str, setting: str, workers: int, seed: int) -> dic
 
     spec = SIZES[size]
     keep, storage, compress, shard = SETTINGS[setting]
+    shard = shard if shard_samples is None or not shard else shard_samples
+    spec = spec | ({"length": length} if length else {})
     (tokens, width), dtype = spec["aux"]
     aux = {"vjepa2": ((tokens // keep, width), dtype)}
     plain = synthetic_layout(num_episodes=spec["units"], aux=aux, vlm=spec["vlm"], shard_samples=shard)
@@ -99,6 +110,7 @@ def measure(work: Path, size: str, setting: str, workers: int, seed: int) -> dic
     assert np.isfinite(batch["aux"]["vjepa2"].float().numpy()).all()
     shutil.rmtree(path)
     return {
+        "shard_samples": shard,
         "mb_per_sample": large / 1e6,
         "disk_mb_per_sample": disk / n / 1e6,
         "files_per_1000": 1000 * large_files(layout, units) / n,
@@ -110,7 +122,7 @@ def measure(work: Path, size: str, setting: str, workers: int, seed: int) -> dic
 def _large_files(path: Path, layout):
     for name, f in layout.features.items():
         if f.large:
-            for folder in (path / name).iterdir():
+            for folder in (d for d in (path / name).iterdir() if d.is_dir()):
                 for chunk in folder.iterdir():
                     if chunk.name != "zarr.json":
                         yield name, chunk
@@ -123,6 +135,9 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=2, help="loader reader threads")
     p.add_argument("--repeats", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--shard-samples", type=int, nargs="+", default=[None],
+                   help="samples per shard file of the sharded settings (default: the setting's)")  # fmt: skip
+    p.add_argument("--length", type=int, default=None, help="samples per unit (default: the size's)")
     args = p.parse_args()
 
     import torch
@@ -131,24 +146,27 @@ def main() -> None:
 
     torch.set_num_threads(1)
     work = Path(tempfile.mkdtemp(prefix="bench_cache_layout_"))
-    print("| sample | setting | MB / sample (large) | on disk | large files / 1000 samples | "
+    print("| sample | setting | shard samples | MB / sample (large) | on disk | large files / 1000 samples | "
           "write samples/s | loader samples/s |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     try:
-        for size in args.sizes:
-            for setting in args.settings:
-                try:
-                    runs = [
-                        measure(work, size, setting, args.workers, args.seed + i) for i in range(args.repeats)
-                    ]
-                except UserError as err:  # e.g. groups of 128 channels in a 64-wide feature
-                    print(f"| {size} | {setting} | n/a: {err} | | | | |", flush=True)
-                    continue
-                r = runs[0]
-                write = "–".join(f"{x['write_per_s']:.0f}" for x in runs)
-                read = "–".join(f"{x['read_per_s']:.0f}" for x in runs)
-                print(f"| {size} | {setting} | {r['mb_per_sample']:.3f} | {r['disk_mb_per_sample']:.3f} | "
-                      f"{r['files_per_1000']:.1f} | {write} | {read} |", flush=True)  # fmt: skip
+        for size, setting, shard in itertools.product(args.sizes, args.settings, args.shard_samples):
+            if shard is not None and not SETTINGS[setting][3]:
+                continue  # a file per sample: no shard size to vary
+            try:
+                runs = [
+                    measure(work, size, setting, args.workers, args.seed + i, shard, args.length)
+                    for i in range(args.repeats)
+                ]
+            except UserError as err:  # e.g. groups of 128 channels in a 64-wide feature
+                print(f"| {size} | {setting} | | n/a: {err} | | | | |", flush=True)
+                continue
+            r = runs[0]
+            write = "–".join(f"{x['write_per_s']:.0f}" for x in runs)
+            read = "–".join(f"{x['read_per_s']:.0f}" for x in runs)
+            print(f"| {size} | {setting} | {r['shard_samples'] or '—'} | {r['mb_per_sample']:.3f} | "
+                  f"{r['disk_mb_per_sample']:.3f} | {r['files_per_1000']:.1f} | {write} | {read} |",
+                  flush=True)  # fmt: skip
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

@@ -245,16 +245,20 @@ def test_verify_names_each_damaged_unit_and_sample_and_changes_nothing(tmp_path,
     assert _files(store.path) == before
 
 
-def test_verify_reads_the_small_features_too(tmp_path, capsys):
-    """A damaged frame_index shard (its bytes have no checksum: the done marker tells) and a
-    deleted chunk file are named like checksum failures."""
-    store = _store(tmp_path / "c.zarr")
+@pytest.mark.parametrize("checksum", ["crc32c", "none"])
+def test_verify_reads_the_small_features_too(tmp_path, capsys, checksum):
+    """A damaged frame_index shard and a deleted chunk file are named: by the shard's crc32c, or
+    in a store made before checksums (no crc32c on its bytes) by the done marker."""
+    store = _store(tmp_path / "c.zarr", checksum=checksum)
     shard = next((store.path / "frame_index" / f"ep_{UNIT}").glob("c.*"))
     _flip(shard, 3 * 8 + 2)  # sample 3's int64
     _chunk(store, "vl_embs", 5, "00_000000").unlink()
     rc, out, _ = _verify(store.path, capsys)
     assert rc == USER_ERROR_EXIT_CODE
-    said = f"unit {UNIT} (episode 1 of synthetic), sample 3: frame_index/ep_{UNIT} says frame_index"
+    if checksum == "crc32c":
+        said = f"unit {UNIT} (episode 1 of synthetic): frame_index/ep_{UNIT}/{shard.name} fails its crc32c"
+    else:
+        said = f"unit {UNIT} (episode 1 of synthetic), sample 3: frame_index/ep_{UNIT} says frame_index"
     assert said in out, out
     assert "unit 00_000000 (episode 0 of synthetic), sample 5: vl_embs/ep_00_000000/c.5.0.0 is missing" in out
 

@@ -118,18 +118,24 @@ def test_damaged_small_feature_shard_is_named_at_start(tmp_path, damage):
         path.write_bytes(path.read_bytes()[:-10])
     with pytest.raises(UserError) as err:
         CacheLoader(store.path, batch_size=4)
-    _named(err, store, "is missing" if damage == "delete" else "does not decode", sample=None)
+    _named(err, store, "is missing" if damage == "delete" else "fails its crc32c checksum", sample=None)
 
 
-def test_flipped_byte_in_frame_index_is_named(tmp_path):
-    store = _store(tmp_path)
+@pytest.mark.parametrize("checksum", ["crc32c", "none"])
+def test_flipped_byte_in_frame_index_is_named(tmp_path, checksum):
+    """New stores: the chunk's crc32c; stores made before (no crc32c over the shard's data,
+    only its index): the done marker."""
+    store = _store(tmp_path, checksum=checksum)
     path = next((store.path / "frame_index" / f"ep_{UNIT}").glob("c.*"))
     data = bytearray(path.read_bytes())
-    data[3 * 8 + 2] ^= 0x01  # sample 3's int64, a byte the shard's index checksum does not cover
+    data[3 * 8 + 2] ^= 0x01  # sample 3's int64
     path.write_bytes(bytes(data))
     with pytest.raises(UserError) as err:
         CacheLoader(store.path, batch_size=4)
-    _named(err, store, "says frame_index 65539, the unit's done marker says 3")
+    if checksum == "crc32c":
+        _named(err, store, "fails its crc32c checksum", sample=None)
+    else:
+        _named(err, store, "says frame_index 65539, the unit's done marker says 3")
 
 
 def test_intact_cache_reads_as_before(tmp_path):

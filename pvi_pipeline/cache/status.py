@@ -178,6 +178,27 @@ def _files_of(layout: CacheLayout, large: bool) -> str:
     return f"{layout.shard_samples} per shard file" if layout.shard_samples else "1 chunk file per sample"
 
 
+def _against_plain(layout: CacheLayout, units: list[UnitSpec]) -> str:
+    """These settings beside the same tokens stored plain, a file per sample (stores before #32)."""
+    from math import prod
+
+    from pvi_pipeline.schemas.cache import _ITEMSIZE
+
+    plain = sum(
+        prod(f.tensor_shape) * _ITEMSIZE[f.tensor_dtype]
+        for f in layout.features.values()
+        if f.storage != "scale"
+    )
+    n = sum(u.num_samples for u in units)
+    large = sum(f.large and f.storage != "scale" for f in layout.features.values())
+    files = large_files(layout, units)
+    return (
+        f"against plain storage, a file per sample: {human_bytes(layout.bytes_per_sample)} vs "
+        f"{human_bytes(plain)} per sample ({plain / layout.bytes_per_sample:.2f}x), "
+        f"{files} vs {large * n} large-feature files"
+    )
+
+
 def plan_text(layout: CacheLayout, units: list[UnitSpec], samples_per_s: float = 100.0) -> str:
     """The dry-run report: units, samples, bytes per sample per feature, totals, read bandwidth."""
     n = sum(u.num_samples for u in units)
@@ -202,6 +223,7 @@ def plan_text(layout: CacheLayout, units: list[UnitSpec], samples_per_s: float =
         storage_line(layout),
         checksum_line(layout) + (" (4 B per sample)" if layout.checksum == "crc32c" else ""),
         files_line(layout, units),
+        _against_plain(layout, units),
         "shrink options: --anchor-stride K divides samples by K; --pool P divides spatial tokens by P^2;"
         " --last-tubelet-only keeps 1 of T/2 V-JEPA2 time slots",
     ]

@@ -273,6 +273,10 @@ class CacheStore:
         try:
             values = array[...]
         except Exception as err:  # zarr's own errors: a damaged shard fails its index checksum
+            if "checksum" in str(err):  # zarr's crc32c codec (small features of new stores)
+                shard = folder / array.metadata.chunk_key_encoding.encode_chunk_key((0,) * array.ndim)
+                problem = "fails its crc32c checksum: its bytes changed after they were written"
+                raise self.corrupt(unit, None, shard, problem) from None
             raise self.corrupt(unit, None, folder, f"does not decode ({type(err).__name__}: {err})") from None
         self._check_values(feature, unit, values, folder, first_row=0)
         return values
@@ -532,7 +536,11 @@ class UnitWriter:
             self._arrays[name] = zarr.create_array(
                 store=str(tmp),
                 shape=shape,
-                chunks=(1, *spec.shape),
+                # small features of new stores: the unit in one chunk (zarr encodes a chunk in
+                # Python: a chunk per sample cost ~0.35 ms per sample and feature to write)
+                chunks=shape
+                if not spec.large and self.store.layout.checksum == "crc32c"
+                else (1, *spec.shape),
                 shards=shards,
                 dtype=spec.dtype,
                 fill_value=_fill_value(spec.dtype),
@@ -687,13 +695,13 @@ def _rows_of(array: Any, coords: tuple[int, ...]) -> tuple[int, int]:
 def _compressors(layout: CacheLayout, spec: FeatureSpec) -> list[Any]:
     """The bytes-to-bytes codecs of a feature's chunks: for large features blosc with
     `--compress`, then crc32c where the store has checksums (last, over the bytes as stored:
-    zarr checks it before it decodes). Small features have none (their shard index has its own)."""
+    zarr checks it before it decodes). Small features: crc32c where the store has checksums."""
     from zarr.codecs import Crc32cCodec
 
     codecs: list[Any] = []
     if spec.large and layout.compress:
         codecs.append(blosc_codec())
-    if spec.large and layout.checksum == "crc32c":
+    if layout.checksum == "crc32c":
         codecs.append(Crc32cCodec())
     return codecs
 
