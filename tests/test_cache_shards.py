@@ -128,11 +128,11 @@ def test_a_sample_read_reads_only_its_bytes(tmp_path, monkeypatch):
 
 
 def test_files_per_sample_count(tmp_path):
-    store = make_synthetic_store(tmp_path / "s.zarr", num_episodes=1, lengths=[600], aux=AUX)
-    assert store.layout.shard_samples == 256  # the default
+    store = make_synthetic_store(tmp_path / "s.zarr", num_episodes=1, lengths=[1500], aux=AUX)
+    assert store.layout.shard_samples == 1024  # the default
     for feature in ("vjepa2", "vl_embs"):
         files = [f for f in os.listdir(store.path / feature / "ep_00_000000") if f != "zarr.json"]
-        assert len(files) == 3  # 600 samples in ceil(600 / 256) files
+        assert len(files) == 2  # 1500 samples in ceil(1500 / 1024) files
 
 
 # -- damage is named ----------------------------------------------------------------------------

@@ -35,7 +35,7 @@ def test_layout_on_disk_is_plain_zarr(tmp_path):
     arr = zarr.open_array(str(store.path / "vjepa2" / "ep_00_000001"), mode="r")
     assert arr.dtype == np.uint16 and arr.attrs["logical_dtype"] == "bfloat16" and arr.chunks == (1, 12, 8)
     files = sorted(os.listdir(store.path / "vjepa2" / "ep_00_000001"))
-    assert files == ["c.0.0.0", "zarr.json"]  # the unit's 8 samples in one shard file (<= 256 each)
+    assert files == ["c.0.0.0", "zarr.json"]  # the unit's 8 samples in one shard file (<= 1024 each)
     assert os.listdir(store.path / "state" / "ep_00_000001") in (
         ["c.0.0", "zarr.json"],
         ["zarr.json", "c.0.0"],

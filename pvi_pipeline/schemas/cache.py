@@ -27,7 +27,10 @@ NEW_STORE_CHECKSUM: Checksum = "crc32c"
 # Large features: samples per shard file (zarr v3's sharding codec; one file holds that many
 # samples of one unit, read one sample at a time through the shard index). 0: one chunk file per
 # sample, the layout of stores made before shards (their root attributes have no "shard_samples").
-NEW_STORE_SHARD_SAMPLES = 256
+# 1024: a whole episode of up to 1024 anchors in one file; the shard size does not change read or
+# write rates (bench/bench_cache_layout.py: 16 to 1024 samples per shard within run-to-run noise,
+# docs/cache_format.md), so the largest that keeps a shard to one episode at paper lengths.
+NEW_STORE_SHARD_SAMPLES = 1024
 
 # FeatureSpec.storage of a feature stored as its values (every store made before quantized
 # storage; left out of the fingerprint) and of the scales array of a quantized feature.
