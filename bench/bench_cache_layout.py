@@ -27,25 +27,28 @@ import tempfile
 import time
 from pathlib import Path
 
+from pvi_pipeline.schemas.cache import NEW_STORE_SHARD_SAMPLES
+
 SIZES = {
     "tiny": {"aux": ((192, 64), "float32"), "vlm": ((16, 64), "float32"), "units": 8, "length": 150},
     "paper": {"aux": ((6912, 1408), "bfloat16"), "vlm": ((896, 2048), "bfloat16"), "units": 2, "length": 48},
 }
 
 # name -> (token fraction kept, --storage, --compress, shard_samples)
+S = NEW_STORE_SHARD_SAMPLES
 SETTINGS = {
     "plain-files": (1, "", False, 0),  # stores made before shards: the reference
-    "plain": (1, "", False, 256),
-    "zstd": (1, "", True, 256),
-    "int8": (1, "int8", False, 256),
-    "int8-g128": (1, "int8-g128", False, 256),
-    "fp8": (1, "fp8", False, 256),
-    "int4": (1, "int4", False, 256),
-    "pool2": (4, "", False, 256),
-    "last-tubelet": (4, "", False, 256),
-    "last-tubelet+int8": (4, "int8", False, 256),
-    "last-tubelet+int4": (4, "int4", False, 256),
-    "last-tubelet+int8,vl-int4": (4, "int8,vl_embs=int4", False, 256),
+    "plain": (1, "", False, S),
+    "zstd": (1, "", True, S),
+    "int8": (1, "int8", False, S),
+    "int8-g128": (1, "int8-g128", False, S),
+    "fp8": (1, "fp8", False, S),
+    "int4": (1, "int4", False, S),
+    "pool2": (4, "", False, S),
+    "last-tubelet": (4, "", False, S),
+    "last-tubelet+int8": (4, "int8", False, S),
+    "last-tubelet+int4": (4, "int4", False, S),
+    "last-tubelet+int8,vl-int4": (4, "int8,vl_embs=int4", False, S),
 }
 
 
@@ -100,14 +103,24 @@ def measure(
     n = sum(u.num_samples for u in units)
     large = sum(f.bytes_per_sample for f in layout.features.values() if f.large)
     disk = sum(f.stat().st_size for _, f in _large_files(path, layout))
-    loader = CacheLoader(path, aux=["vjepa2"], batch_size=16, seed=seed, num_workers=workers)
-    next(loader)  # thread start-up
-    t0 = time.perf_counter()
-    for _ in range(-(-n // 16)):
-        batch = next(loader)
-    read_s = time.perf_counter() - t0
-    loader.close()
-    assert np.isfinite(batch["aux"]["vjepa2"].float().numpy()).all()
+    rates = {}
+    # dequantized on the CPU (train --device cpu), and handed out quantized (a GPU trainer: the
+    # codes and scales go to the device, which dequantizes them)
+    for dequantize in (True, False):
+        loader = CacheLoader(
+            path, aux=["vjepa2"], batch_size=16, seed=seed, num_workers=workers, dequantize=dequantize
+        )
+        next(loader)  # thread start-up
+        t0 = time.perf_counter()
+        for _ in range(-(-n // 16)):
+            batch = next(loader)
+        rates[dequantize] = -(-n // 16) * 16 / (time.perf_counter() - t0)
+        loader.close()
+        aux = batch["aux"]["vjepa2"]
+        assert np.isfinite((aux if dequantize else aux.dequantize()).float().numpy()).all()
+        if not layout.features["vjepa2"].quantized and not layout.features["vl_embs"].quantized:
+            rates[False] = rates[True]
+            break
     shutil.rmtree(path)
     return {
         "shard_samples": shard,
@@ -115,7 +128,8 @@ def measure(
         "disk_mb_per_sample": disk / n / 1e6,
         "files_per_1000": 1000 * large_files(layout, units) / n,
         "write_per_s": n / write_s,
-        "read_per_s": -(-n // 16) * 16 / read_s,
+        "read_per_s": rates[True],
+        "read_quantized_per_s": rates[False],
     }
 
 
@@ -147,8 +161,8 @@ def main() -> None:
     torch.set_num_threads(1)
     work = Path(tempfile.mkdtemp(prefix="bench_cache_layout_"))
     print("| sample | setting | shard samples | MB / sample (large) | on disk | large files / 1000 samples | "
-          "write samples/s | loader samples/s |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|")
+          "write samples/s | loader samples/s | loader, quantized out |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     try:
         for size, setting, shard in itertools.product(args.sizes, args.settings, args.shard_samples):
             if shard is not None and not SETTINGS[setting][3]:
@@ -164,8 +178,9 @@ def main() -> None:
             r = runs[0]
             write = "–".join(f"{x['write_per_s']:.0f}" for x in runs)
             read = "–".join(f"{x['read_per_s']:.0f}" for x in runs)
+            quantized = "–".join(f"{x['read_quantized_per_s']:.0f}" for x in runs)
             print(f"| {size} | {setting} | {r['shard_samples'] or '—'} | {r['mb_per_sample']:.3f} | "
-                  f"{r['disk_mb_per_sample']:.3f} | {r['files_per_1000']:.1f} | {write} | {read} |",
+                  f"{r['disk_mb_per_sample']:.3f} | {r['files_per_1000']:.1f} | {write} | {read} | {quantized} |",
                   flush=True)  # fmt: skip
     finally:
         shutil.rmtree(work, ignore_errors=True)

@@ -116,8 +116,8 @@ def main() -> None:
             feats = transform(x.reshape(len(x), num_tokens, -1), setting, grid)
             r2, rmse = cross_validated_r2(feats, y, groups)
             cells.append(f"{r2:.3f} ({rmse:.2f})")
-        tokens = transform(probes["cue"][0][:1].reshape(1, num_tokens, -1), setting, grid).size
-        tokens //= probes["cue"][0].shape[1] // num_tokens
+        width = probes["cue"][0].size // (len(probes["cue"][0]) * num_tokens)
+        tokens = transform(probes["cue"][0][:1].reshape(1, num_tokens, -1), setting, grid).size // width
         print(f"| {setting} | {tokens} | {cells[0]} | {cells[1]} |", flush=True)
 
 
