@@ -25,6 +25,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 import torch
+from transformers import get_cosine_schedule_with_warmup
 
 from pvi_pipeline.data.stats import compute_stats, normalize, unnormalize
 from pvi_pipeline.data.windows import action_chunk
@@ -33,7 +34,6 @@ from pvi_pipeline.models.action_head import FlowMatchingActionHead
 from pvi_pipeline.models.config import ActionHeadConfig
 from pvi_pipeline.schemas import keys
 from pvi_pipeline.sim import make_env, make_expert
-from pvi_pipeline.training.optim import lr_factor
 
 HORIZON = keys.ACTION_HORIZON
 EVAL_SEED0 = 100_000  # held-out seeds, far from the demo seeds 0..N-1
@@ -117,7 +117,7 @@ def train(head, samples, norm: Normalizer, steps: int, batch: int, lr: float, se
     vl = torch.zeros(batch, 1, head.cfg.backbone_embedding_dim)
     opt = torch.optim.AdamW(head.parameters(), lr=lr, betas=(0.95, 0.999), weight_decay=1e-5)
     warm = math.ceil(0.05 * steps)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: lr_factor(s, steps, warm))
+    sched = get_cosine_schedule_with_warmup(opt, warm, steps)  # train's schedule (training/optim.py)
     gen = torch.Generator().manual_seed(seed)
     losses = []
     head.train()
