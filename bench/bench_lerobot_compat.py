@@ -1,13 +1,13 @@
 """Load a dataset written by `pvi-pipeline demos` with the real `lerobot` package.
 
     pvi-pipeline demos --task transfer_cube --episodes 2 --out /tmp/demos --image-size 64x96
-    /work/venv-lerobot/bin/python bench/bench_lerobot_compat.py /tmp/demos
+    .venv-lerobot/bin/python bench/bench_lerobot_compat.py /tmp/demos
 
 Runs in any environment that has `lerobot` (it does not import pvi_pipeline, so a separate venv
 with lerobot's own pins works); prints SKIP and exits 0 when lerobot is absent. Checks:
 LeRobotDataset opens the folder with no Hub access; metadata (version, episodes, frames, fps,
 tasks); the first frame of the first episode and the first and last frame of the last episode
-(the v3.0 drift case of reference §4.1) for every camera; state/action equal the parquet
+(the v3.0 drift case of docs/reference/lerobot_format.md §4.1) for every camera; state/action equal the parquet
 rows bit for bit; camera frames match a PyAV decode of the same mp4 (at the episode's
 from_timestamp: the writer packs many episodes per file by default); `meta/stats.json` loads
 with every LeRobot stat (min/max/mean/std/count/q01..q99) for every feature; a

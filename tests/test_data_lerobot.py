@@ -399,7 +399,7 @@ def _features():
 
 
 def test_read_v21_layout(tmp_path):
-    """A v2.1 dataset written by hand after reference §2.9: one parquet + one mp4 per episode."""
+    """A v2.1 dataset written by hand after docs/reference/lerobot_format.md §2.9: one parquet + one mp4 per episode."""
     root = tmp_path / "v21"
     eps = [random_episode(n, ["cam_high"], SIZE, seed=n) for n in (15, 18)]
     (root / "meta").mkdir(parents=True)

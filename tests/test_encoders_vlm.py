@@ -106,7 +106,8 @@ def test_bad_inputs(vlm, images):
 def test_groot_n15_sizes_from_config_alone():
     spec = spec_from_preset("vlm-groot-n1.5")
     assert (spec.width, spec.image_tokens_per_view, spec.select_layer) == (2048, 256, 12)
-    assert spec.num_params == 1_344_716_736  # reference §3.1: unique VLM params, lm_head tied
+    # docs/reference/groot_n15_action_head.md §3.1: unique VLM params, lm_head tied
+    assert spec.num_params == 1_344_716_736
     with pytest.raises(UserError, match="GR00T-N1.5-3B"):
         load_vlm("vlm-groot-n1.5")
 

@@ -15,7 +15,8 @@ MATCHED = [key for key in PAPER_TABLES if key[0] != "controlvla"]
 
 
 def test_frozen_module_counts_from_transformers_configs():
-    assert params_stage.vlm_params() == 1_655_357_376  # reference §3.1, lm_head counted separately
+    # docs/reference/groot_n15_action_head.md §3.1, lm_head counted separately
+    assert params_stage.vlm_params() == 1_655_357_376
     assert params_stage.encoder_params("vjepa2-vitg-384")[1] == 1408
     assert params_stage.encoder_params("dinov2-giant")[1] == 1536
 

@@ -1,6 +1,6 @@
 """`CacheLoader`: an infinite, exactly resumable stream of training batches from feature caches.
 
-Reading strategy (reference zarr_cache_bench.md §6.4):
+Reading strategy (docs/reference/zarr_cache_bench.md §6.4):
 - the small per-sample arrays (state, action chunk + mask, VLM mask, indices: ~1 KB a sample)
   of every committed unit are read once at start-up, one call per (feature, unit), and held in
   RAM, already normalized with the cache's statistics;

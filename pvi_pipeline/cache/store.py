@@ -10,7 +10,7 @@
 
 Create-then-fill: `CacheStore.create` (the coordinator, once) builds the whole hierarchy in a
 temporary sibling folder and renames it into place, so concurrent creators cannot interleave
-(zarr's own creation is check-then-write; reference zarr_cache_bench.md §4.5). Workers only add
+(zarr's own creation is check-then-write; docs/reference/zarr_cache_bench.md §4.5). Workers only add
 their own `ep_<unit>` arrays, each written in a temp folder, synced once per unit and renamed: two workers never
 write the same file, and a reader never sees half a unit.
 
@@ -86,7 +86,7 @@ def sync_to_disk() -> None:
 
     One `os.sync()` is one journal commit; an fsync per chunk file is one each. Measured on the
     2-core test machine: 160 files of 25 KB took 240-380 ms with per-file fsync, 10-16 ms with
-    os.sync() (reference zarr_cache_bench.md §4.7 step 3 does the same)."""
+    os.sync() (docs/reference/zarr_cache_bench.md §4.7 step 3 does the same)."""
     os.sync()
 
 

@@ -1,4 +1,4 @@
-"""LeRobot layout facts shared by the reader and the writer (reference `lerobot_format.md` §2).
+"""LeRobot layout facts shared by the reader and the writer (docs/reference/lerobot_format.md §2).
 
 Paths, default features, the `DatasetError` type and the small Arrow helpers both sides need.
 """

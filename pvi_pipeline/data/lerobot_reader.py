@@ -2,7 +2,7 @@
 
 Each episode is located through the episode metadata (v3.0 `meta/episodes/*.parquet`, v2.1
 `meta/episodes.jsonl` + path templates); its rows come from one parquet read and every camera's
-frames from one sequential decode of the episode's time range (reference §4.2). Every problem
+frames from one sequential decode of the episode's time range (docs/reference/lerobot_format.md §4.2). Every problem
 raises `DatasetError(file, episode, field, reason)`.
 
 What is checked, and when:

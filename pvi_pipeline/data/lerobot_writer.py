@@ -1,6 +1,6 @@
 """Write LeRobot v3.0 datasets one episode at a time, resumable after an interruption.
 
-Layout (the one LeRobot v3.0 writes, reference `lerobot_format.md` §2.2): episodes are packed
+Layout (the one LeRobot v3.0 writes, docs/reference/lerobot_format.md §2.2): episodes are packed
 in order into `data/chunk-XXX/file-YYY.parquet` (one row group per episode, a global `index`
 column) and, per camera, into `videos/<key>/chunk-XXX/file-YYY.mp4` (stream copy, no re-encode;
 episode e of a file starts at `from_timestamp = frames before it / fps`). A stream moves to its

@@ -3,7 +3,7 @@
 Works on numpy arrays and torch tensors alike; stats are plain dicts of lists so they travel in
 JSON (LeRobot `meta/stats.json`, cache attributes, run configs).
 
-The statistics are LeRobot's (`lerobot/datasets/compute_stats.py`, reference `lerobot_format.md`
+The statistics are LeRobot's (`lerobot/datasets/compute_stats.py`, docs/reference/lerobot_format.md
 §2.6-2.7): `min`, `max`, `mean`, `std` (population), `count` and the quantiles `q01`, `q10`,
 `q50`, `q90`, `q99` (`DEFAULT_QUANTILES`). Vectors [N, D] give lists of D values, 1-D columns
 (timestamp, frame_index, ...) lists of one value, images lists shaped [3, 1, 1] (per channel, in

@@ -1,7 +1,7 @@
 """MP4 encode/decode with PyAV: one video stream per camera, frame i at exactly i / fps.
 
 Encoding puts every frame on an exact grid (stream time base 1/fps, pts = i), which is what
-LeRobot's timestamp lookups need (reference `lerobot_format.md` §4.1). `concat_videos` packs
+LeRobot's timestamp lookups need (docs/reference/lerobot_format.md §4.1). `concat_videos` packs
 episodes into one v3.0 file by stream copy (packets remuxed with a frame offset, nothing
 re-encoded), so frames decode bit-identically to the per-episode encode. Decoding is sequential:
 a whole file, or the `[from_s, to_s)` range of a v3.0 file holding several episodes, in one pass

@@ -1,4 +1,4 @@
-"""Frozen VLM embeddings following GR00T N1.5's Eagle 2.5 backbone (reference §3).
+"""Frozen VLM embeddings following GR00T N1.5's Eagle 2.5 backbone (docs/reference/groot_n15_action_head.md §3).
 
 Recipe: each view's current frame -> SigLIP vision tower (`SiglipVisionModel.last_hidden_state`,
 post-layernorm; 256 tokens at 224 px / patch 14) -> connector `mlp1` = one Linear(1152 -> 2048),
@@ -102,7 +102,7 @@ def build_word_tokenizer(num_views: int, words: list[str] = TINY_WORDS):
 
 # ---- presets (configs as dicts, so specs need no weights) -----------------------------------------
 
-# GR00T N1.5 (nvidia/GR00T-N1.5-3B) backbone sizes, reference §3.
+# GR00T N1.5 (nvidia/GR00T-N1.5-3B) backbone sizes, docs/reference/groot_n15_action_head.md §3.
 VLM_GROOT_N15: dict[str, Any] = {
     "model_type": MODEL_TYPE,
     "num_views": len(VIEWS),
@@ -575,12 +575,12 @@ def convert_groot_backbone(
 ) -> Path:
     """Write a VLM folder (module docstring format) from a GR00T N1.5 checkpoint's backbone.
 
-    checkpoint: folder with the N1.5 `*.safetensors` (keys `backbone.eagle_model.*`, reference §5.2)
+    checkpoint: folder with the N1.5 `*.safetensors` (keys `backbone.eagle_model.*`, docs/reference/groot_n15_action_head.md §5.2)
     tokenizer:  folder with the Eagle 2.5 tokenizer (must know `<IMG_CONTEXT>`)
     config:     sizes, default the N1.5 ones (`VLM_GROOT_N15`)
     Tensors are regrouped without building the model: decoder layers past `select_layer` are
     dropped, and a checkpoint that stores only the tied `lm_head.weight` gets it as
-    `embed_tokens.weight` (reference §5.3). `load_vlm(out)` then checks every key.
+    `embed_tokens.weight` (docs/reference/groot_n15_action_head.md §5.3). `load_vlm(out)` then checks every key.
     """
     from safetensors import safe_open
     from safetensors.torch import save_file

@@ -5,7 +5,7 @@
     loss, metrics = head.loss(batch)           # batch: pvi_pipeline.schemas.keys names
     actions = head.sample(batch, steps=4)      # [B, H, action_dim]
 
-Data flow (reference §1-2): vl_embs [B, S, 2048] -> vlln -> vl_self_attention -> DiT cross-attention
+Data flow (docs/reference/groot_n15_action_head.md §1-2): vl_embs [B, S, 2048] -> vlln -> vl_self_attention -> DiT cross-attention
 K/V. state [B, 14] (low-dim mode: ++ environment_state [B, E]) -> pad 64 -> state_encoder -> 1 token; noisy actions [B, 16, 32] + bucket tau ->
 action_encoder (+ position_embedding) -> 16 tokens; DiT input = [state, future tokens, actions]
 [B, 49, 1536]; DiT output [B, 49, 1024] -> action_decoder -> last 16 tokens = velocity [B, 16, 32].
@@ -53,7 +53,7 @@ class HeadContext:
 
 
 class FlowMatchingActionHead(nn.Module):
-    """N1.5 action head; parameter names match the checkpoint's `action_head.*` keys (reference §5.1)."""
+    """N1.5 action head; parameter names match the checkpoint's `action_head.*` keys (docs/reference/groot_n15_action_head.md §5.1)."""
 
     def __init__(self, cfg: ActionHeadConfig):
         super().__init__()

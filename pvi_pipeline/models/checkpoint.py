@@ -3,7 +3,7 @@
     head = load_groot_action_head("/ckpt/GR00T-N1.5-3B")             # dir with config.json + safetensors
     head = load_groot_action_head(state_dict, ActionHeadConfig.preset("groot-n1.5"))
 
-Keys are those of HF `save_pretrained` of GR00T_N1_5 (reference §5.1): `action_head.` is stripped
+Keys are those of HF `save_pretrained` of GR00T_N1_5 (docs/reference/groot_n15_action_head.md §5.1): `action_head.` is stripped
 (LeRobot ports add `_groot_model.` in front, also stripped); `backbone.*` keys are ignored. The load is
 strict: a missing, unexpected or wrongly shaped key raises with the key names.
 """

@@ -1,7 +1,7 @@
 """Action-head configuration: GR00T N1.5 dimensions and a tiny CPU preset.
 
 Field names follow N1.5's `action_head_cfg` / `diffusion_model_cfg` / `vl_self_attention_cfg`
-(reference: ../shared/reference/groot_n15_action_head.md §0.3), with one renaming: N1.5's
+(reference: docs/reference/groot_n15_action_head.md §0.3), with one renaming: N1.5's
 `action_dim` (32, the padded width) is `max_action_dim` here, and `state_dim` / `action_dim` are the
 robot's real, unpadded widths (14 for bimanual ALOHA). The head pads inputs internally.
 """
@@ -67,7 +67,7 @@ class ActionHeadConfig:
     vl_num_attention_heads: int = 32
     vl_attention_head_dim: int = 64
     vl_dropout: float = 0.2
-    # N1.5 passes the VL mask to the DiT but ignores it (reference §2.3); False reproduces that.
+    # N1.5 passes the VL mask to the DiT but ignores it (docs/reference/groot_n15_action_head.md §2.3); False reproduces that.
     use_vl_mask: bool = False
     # Learned position embeddings (`vl_position_embedding`, one per real-token position, counted
     # from the first unpadded token) added to the VL tokens after vlln. 0: none, as N1.5, whose
@@ -82,7 +82,7 @@ class ActionHeadConfig:
     # (loss stuck at ~1.0, measured). None: N(0, 1/fan_in).
     embodiment_init_std: float | None = 0.02
 
-    # Flow matching (reference §2.5; t = 1 is clean data).
+    # Flow matching (docs/reference/groot_n15_action_head.md §2.5; t = 1 is clean data).
     noise_beta_alpha: float = 1.5
     noise_beta_beta: float = 1.0
     noise_s: float = 0.999

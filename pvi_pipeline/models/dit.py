@@ -2,7 +2,7 @@
 
 Module and parameter names follow the diffusers classes N1.5 is built from (Attention,
 FeedForward, Timesteps, TimestepEmbedding), so N1.5 checkpoint keys load by name
-(reference: ../shared/reference/groot_n15_action_head.md §1, §2.2, §5.1).
+(reference: docs/reference/groot_n15_action_head.md §1, §2.2, §5.1).
 
 Injection is a set of named, optional forward arguments (diffusers ControlNet style); the
 injection methods never patch these modules:

@@ -1,4 +1,4 @@
-"""Embodiment-specific layers of the GR00T N1.5 action head (reference §2.1, §2.2).
+"""Embodiment-specific layers of the GR00T N1.5 action head (docs/reference/groot_n15_action_head.md §2.1, §2.2).
 
 Each embodiment slot has its own weights; a sample picks its slot by `embodiment_id`.
 `W` is stored (in, out), the transpose of nn.Linear, as in the N1.5 checkpoint.

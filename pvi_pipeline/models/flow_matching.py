@@ -1,4 +1,4 @@
-"""Flow-matching pieces of GR00T N1.5 (reference §2.5). t = 1 is clean data.
+"""Flow-matching pieces of GR00T N1.5 (docs/reference/groot_n15_action_head.md §2.5). t = 1 is clean data.
 
 x_t = (1 - t) eps + t a, target velocity v = a - eps, t = (s - u) / s with u ~ Beta(alpha, beta),
 integer bucket tau = long(t * buckets) (truncation toward 0) feeds both time embeddings.

@@ -5,13 +5,13 @@ Defaults follow the paper and GR00T N1.5's fine-tune recipe, each with its sourc
   fine-tuning schedules, using learning rate 1e-4 and batch size 32"); the paper trains 20k steps
   for standard tasks; the default here is 2000 steps, a length a CPU run can afford.
 - AdamW betas (0.95, 0.999), cosine schedule, bf16: GR00T N1.5 `scripts/gr00t_finetune.py` ->
-  HF `TrainingArguments` (../shared/reference/lerobot_format.md §6.2).
+  HF `TrainingArguments` (docs/reference/lerobot_format.md §6.2).
 - weight_decay 1e-5, warmup_ratio 0.05, save every 1000 steps, seed 42: the same script's defaults
   (lerobot_format.md §6.2 table).
 - eps 1e-8 and max_grad_norm 1.0: HF `TrainingArguments` defaults, which the GR00T script does not
   override.
 - dropout 0.2 in the DiT and VL self-attention: N1.5 `diffusion_model_cfg` / `vl_self_attention_cfg`
-  (../shared/reference/groot_n15_action_head.md §0.3); `None` here keeps the preset's value.
+  (docs/reference/groot_n15_action_head.md §0.3); `None` here keeps the preset's value.
 """
 
 from __future__ import annotations

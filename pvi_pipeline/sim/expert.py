@@ -2,7 +2,7 @@
 
 Per control step the TCP targets are interpolated (linear position and gripper, slerp orientation),
 a mink FrameTask per TCP site plus a light PostureTask is solved with daqp under joint limits, and
-the action is [q_ik[0:6], g_L, q_ik[8:14], g_R] (reference aloha_scenes.md §4). Because the IK runs
+the action is [q_ik[0:6], g_L, q_ik[8:14], g_R] (docs/reference/aloha_scenes.md §4). Because the IK runs
 in the sim that is replayed, replaying the recorded actions from the same reset is bit-exact.
 
 Each arm first turns its TCP to the first waypoint's orientation in place, then moves. At home the

@@ -2,7 +2,7 @@
 our cameras, TCP sites and a fast renderer.
 
 Nothing here touches gym-aloha's env module (its `BOX_POSE` is a process-wide global); only the
-XML/STL assets are read. Facts and pitfalls: ../shared/reference/aloha_scenes.md.
+XML/STL assets are read. Facts and pitfalls: docs/reference/aloha_scenes.md.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ def _forward_wrist_quat(tilt_deg: float) -> np.ndarray:
 CAM_HIGH_POS = (0.0, 0.30, 0.52)
 CAM_HIGH_TARGET = (0.0, 0.54, 0.0)
 CAM_HIGH_FOVY = 64.0
-# Forward wrist cameras (reference §7.7): on gripper_link, 7 cm up, tilted 35 deg down, fovy 75.
+# Forward wrist cameras (docs/reference/aloha_scenes.md §7.7): on gripper_link, 7 cm up, tilted 35 deg down, fovy 75.
 WRIST_CAM_POS = (0.04, 0.0, 0.065)
 WRIST_CAM_TILT_DEG = 30.0
 WRIST_CAM_FOVY = 75.0
@@ -74,7 +74,7 @@ def load_base_spec() -> mujoco.MjSpec:
     spec.delete(spec.body("box"))
     for key in list(spec.keys):  # the shipped keyframe has the cube's qpos
         spec.delete(key)
-    # Render fix (reference §1.2): shadows and MSAA cost ~9x on llvmpipe.
+    # Render fix (docs/reference/aloha_scenes.md §1.2): shadows and MSAA cost ~9x on llvmpipe.
     spec.visual.quality.shadowsize = 0
     spec.visual.quality.offsamples = 0
     # The scene's znear (0.1 x extent = 0.17 m) clips the fingers in the wrist views.

@@ -49,7 +49,7 @@ def encoder_params(name: str) -> tuple[int, int]:
 
 @functools.cache
 def vlm_params() -> int:
-    """GR00T N1.5's Eagle 2.5 VLM (reference §3.1) with lm_head counted separately, as the paper
+    """GR00T N1.5's Eagle 2.5 VLM (docs/reference/groot_n15_action_head.md §3.1) with lm_head counted separately, as the paper
     does (1.655 B): the `vlm-groot-n1.5` preset stops at the final norm, and lm_head is tied."""
     from pvi_pipeline.encoders import spec_from_preset
 
