@@ -89,11 +89,15 @@ def chunk_codecs(array: Any) -> list[Any]:
     return codecs
 
 
+# `extract --compress`: zstd level 1, byte shuffle of 2-byte items, 1 MiB blocks
+BLOSC = {"cname": "zstd", "clevel": 1, "typesize": 2, "blocksize": 1 << 20}
+
+
 def blosc_codec() -> Any:
-    """The compressor of `extract --compress` (zstd level 1, byte shuffle, 1 MiB blocks)."""
+    """The compressor of `extract --compress` as a zarr codec (`BLOSC`, byte shuffle)."""
     from zarr.codecs import BloscCodec
 
-    return BloscCodec(cname="zstd", clevel=1, shuffle="shuffle", typesize=2, blocksize=1 << 20)
+    return BloscCodec(shuffle="shuffle", **BLOSC)
 
 
 def encode_chunk(sample: np.ndarray, compressed: bool, checksummed: bool) -> list[Any]:
@@ -105,7 +109,12 @@ def encode_chunk(sample: np.ndarray, compressed: bool, checksummed: bool) -> lis
     data: Any = sample.data
     if compressed:
         data = numcodecs.blosc.compress(
-            sample.view(np.uint8), b"zstd", 1, numcodecs.blosc.SHUFFLE, 1 << 20, typesize=2
+            sample.view(np.uint8),
+            BLOSC["cname"].encode(),
+            BLOSC["clevel"],
+            numcodecs.blosc.SHUFFLE,
+            BLOSC["blocksize"],
+            typesize=BLOSC["typesize"],
         )
     return [data, crc32c_trailer(data)] if checksummed else [data]
 

@@ -144,8 +144,8 @@ def verify_store(
             found += damaged
             bar.update(unit.num_samples)
             bar.set_postfix(damaged=len(found), refresh=False)
-    large = sum(f.large for f in store.layout.features.values())
-    files = sum(large * u.num_samples + len(store.layout.features) - large for u in units)
+    small = sum(not f.large for f in store.layout.features.values())
+    files = large_files(store.layout, units) + small * len(units)
     read = f"{len(units)} committed units, {files} chunk and shard files read"
     if not found:
         checked = "crc32c checksums, sizes, values" if store.layout.checksum == "crc32c" else "sizes, values"
@@ -180,15 +180,7 @@ def _files_of(layout: CacheLayout, large: bool) -> str:
 
 def _against_plain(layout: CacheLayout, units: list[UnitSpec]) -> str:
     """These settings beside the same tokens stored plain, a file per sample (stores before #32)."""
-    from math import prod
-
-    from pvi_pipeline.schemas.cache import _ITEMSIZE
-
-    plain = sum(
-        prod(f.tensor_shape) * _ITEMSIZE[f.tensor_dtype]
-        for f in layout.features.values()
-        if f.storage != "scale"
-    )
+    plain = sum(f.tensor_bytes_per_sample for f in layout.features.values() if f.storage != "scale")
     n = sum(u.num_samples for u in units)
     large = sum(f.large and f.storage != "scale" for f in layout.features.values())
     files = large_files(layout, units)

@@ -61,6 +61,8 @@ class CorruptChunk(UserError):
     """A damaged file of a committed unit (`CacheStore.corrupt`). `where`: the unit, its episode,
     the samples and the file with what is wrong, without the advice (for lists of them)."""
 
+    whole_shard = False  # True: a file holding many samples is damaged as a whole
+
     def __init__(self, message: str, unit: str, where: str):
         super().__init__(message)
         self.unit, self.where = unit, where
@@ -302,10 +304,11 @@ class CacheStore:
         try:
             data = INDEX_CACHE.read(path, row - shard * per_shard, per_shard)
             values = decode_chunk(array, data)
-        except FileNotFoundError:
-            raise self.corrupt(unit, _rows_of(array, (shard,)), path, "is missing (deleted?)") from None
-        except ShardIndexError as err:
-            raise self.corrupt(unit, _rows_of(array, (shard,)), path, str(err)) from None
+        except (FileNotFoundError, ShardIndexError) as err:
+            problem = "is missing (deleted?)" if isinstance(err, FileNotFoundError) else str(err)
+            whole = self.corrupt(unit, _rows_of(array, (shard,)), path, problem)
+            whole.whole_shard = True  # every sample of the shard is unreadable
+            raise whole from None
         except ValueError as err:
             raise self.corrupt(unit, (row, row + 1), path, str(err)) from None
         self._check_values(feature, unit, values, path, first_row=row)
@@ -385,9 +388,8 @@ class CacheStore:
                     self._read_from_shard(feature, unit, array, row)
                 except CorruptChunk as err:
                     found.append(err)
-                    if not err.where.endswith("(deleted?)") and "shard index" not in err.where:
-                        continue
-                    break  # the shard as a whole
+                    if err.whole_shard:
+                        break  # one error for the shard
         return found
 
     def _check_marker(self, feature: str, unit: str, values: np.ndarray) -> None:

@@ -325,10 +325,11 @@ class RunPolicy:
         feats = online_features(
             self.history, t, self.encoders, self.vlm, self.window, obs["instruction"], timing=timing
         )
-        for name, storage in self.storage.items():  # what the cache gave the policy in training
+        if self.storage:  # what the cache gave the policy in training
             from pvi_pipeline.cache.quantize import roundtrip
 
-            feats[name] = roundtrip(feats[name], storage)
+            for name, storage in self.storage.items():
+                feats[name] = roundtrip(feats[name], storage)
         state = normalize(np.asarray(obs["state"], dtype=np.float32)[None], self.stats["state"])  # [1, S]
         batch = {
             keys.B_STATE: torch.as_tensor(np.asarray(state, dtype=np.float32), device=self.device),

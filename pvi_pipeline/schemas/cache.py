@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -94,6 +95,11 @@ class FeatureSpec(_Strict):
         if self.storage.startswith("int4"):
             return [*self.shape[:-1], 2 * self.shape[-1]]
         return list(self.shape)
+
+    @property
+    def tensor_bytes_per_sample(self) -> int:
+        """Bytes of what the loader hands out per sample (a quantized feature dequantized)."""
+        return math.prod(self.tensor_shape) * _ITEMSIZE[self.tensor_dtype]
 
     @property
     def tensor_dtype(self) -> str:
